@@ -1,0 +1,244 @@
+"""ContactCVAE and Top1Baseline: shapes, loss terms, training behaviour, determinism."""
+
+import dataclasses
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from vmao_model import ContactCVAE, ModelConfig, Top1Baseline, contact_labels_batch, contact_loss
+from vmao_model.cvae import SetUpConv
+
+
+def _n_params(module):
+    return sum(p.numel() for p in module.parameters())
+
+
+# ----------------------------------------------------------------------------- configuration
+
+
+def test_default_config_follows_the_paper():
+    cfg = ModelConfig()
+    assert cfg.npoints == (1024, 256, 64) and cfg.latent_dim == 16 and cfg.contact_channels == 2
+
+
+@pytest.mark.parametrize(
+    "changes, match",
+    [
+        ({"sa_radius": (0.1, 0.2)}, "sa_radius"),
+        ({"npoints": (16, 64, 4)}, "decrease"),
+        ({"final_layer": "linear"}, "final_layer"),
+        ({"latent_dim": 0}, "latent_dim"),
+    ],
+)
+def test_config_rejects_inconsistent_settings(tiny_config, changes, match):
+    with pytest.raises(ValueError, match=match):
+        dataclasses.replace(tiny_config, **changes)
+
+
+# ----------------------------------------------------------------------------- shapes
+
+
+def test_every_level_has_the_documented_shape(tiny_config, scenes):
+    torch.manual_seed(0)
+    model = ContactCVAE(tiny_config)
+    levels, indices = model.encode(scenes.xyz, scenes.rgb)
+    B, N = scenes.xyz.shape[:2]
+    assert [tuple(l.xyz.shape) for l in levels] == [(B, N, 3), (B, 64, 3), (B, 16, 3), (B, 4, 3)]
+    assert [l.features.shape[-1] for l in levels] == [3, 32, 64, 64]
+    assert [tuple(i.neighbours.shape) for i in indices] == [(B, 64, 16), (B, 16, 16), (B, 4, 8)]
+    mu, logvar = model.posterior(scenes.xyz, scenes.rgb, scenes.labels, indices)
+    assert mu.shape == logvar.shape == (B, 4)
+    out = model(scenes.xyz, scenes.rgb, scenes.labels)
+    assert out.logits.shape == (B, N, 2) and out.z.shape == (B, 4)
+    assert torch.isfinite(out.logits).all()
+    assert [up.out_channels for up in model.decoder.ups] == [64, 64, 32]
+
+
+def test_fp_final_layer(tiny_config, scenes):
+    cfg = dataclasses.replace(tiny_config, final_layer="fp")
+    model = ContactCVAE(cfg)
+    assert not isinstance(model.decoder.ups[-1], SetUpConv)
+    assert model(scenes.xyz, scenes.rgb, scenes.labels).logits.shape == (4, 256, 2)
+
+
+def test_top1_has_no_latent_and_shares_the_cvae_layers(tiny_config, scenes):
+    torch.manual_seed(0)
+    top1, cvae = Top1Baseline(tiny_config), ContactCVAE(tiny_config)
+    assert top1.latent_dim == 0 and not hasattr(top1, "posterior")
+    assert not any(name.startswith("posterior") for name, _ in top1.named_parameters())
+    # Same encoder; the decoder differs only by the latent_dim extra inputs of its first layer.
+    first = cvae.decoder.ups[0].mlp.linears[0]
+    extra = tiny_config.latent_dim * first.out_features
+    assert _n_params(cvae) - _n_params(top1) == _n_params(cvae.posterior) + extra
+    assert type(top1.encoder) is type(cvae.encoder) and type(top1.decoder) is type(cvae.decoder)
+    out = top1(scenes.xyz, scenes.rgb, scenes.labels)
+    assert out.logits.shape == (4, 256, 2) and out.mu is None and out.z is None
+    assert top1.loss(out, scenes.labels).kl.item() == 0.0
+    with pytest.raises(ValueError, match="no latent"):
+        top1(scenes.xyz, scenes.rgb, z=torch.zeros(4, 4))
+
+
+@pytest.mark.parametrize(
+    "xyz_shape, rgb_shape, contact_shape, match",
+    [
+        ((4, 256, 2), (4, 256, 3), None, "xyz"),
+        ((256, 3), (256, 3), None, "xyz"),
+        ((4, 256, 3), (4, 255, 3), None, "rgb"),
+        ((4, 256, 3), (4, 256, 3), (4, 256, 1), "contact"),
+        ((4, 32, 3), (4, 32, 3), None, "fewer than npoints"),
+    ],
+)
+def test_bad_input_shapes(tiny_config, xyz_shape, rgb_shape, contact_shape, match):
+    model = ContactCVAE(tiny_config)
+    contact = None if contact_shape is None else torch.rand(contact_shape)
+    with pytest.raises(ValueError, match=match):
+        model(torch.rand(xyz_shape), torch.rand(rgb_shape), contact)
+    with pytest.raises(ValueError, match="z of shape"):
+        ContactCVAE(tiny_config)(torch.rand(4, 256, 3), torch.rand(4, 256, 3), z=torch.zeros(4, 5))
+
+
+# ----------------------------------------------------------------------------- latent code
+
+
+def test_decoder_depends_on_z_and_eval_posterior_is_its_mean(tiny_config, scenes):
+    torch.manual_seed(0)
+    model = ContactCVAE(tiny_config).eval()
+    with torch.no_grad():
+        a = model(scenes.xyz, scenes.rgb, z=torch.zeros(4, 4)).logits
+        b = model(scenes.xyz, scenes.rgb, z=torch.ones(4, 4)).logits
+        assert not torch.allclose(a, b)
+        p1 = model(scenes.xyz, scenes.rgb, scenes.labels)
+        p2 = model(scenes.xyz, scenes.rgb, scenes.labels)
+        assert torch.equal(p1.z, p1.mu) and torch.equal(p1.logits, p2.logits)
+        prior = model(scenes.xyz, scenes.rgb)
+        assert prior.mu is None and prior.z.shape == (4, 4)
+    model.train()
+    noisy = model(scenes.xyz, scenes.rgb, scenes.labels)
+    assert not torch.equal(noisy.z, noisy.mu)
+
+
+def test_sample_z_is_reproducible_with_a_generator(tiny_config):
+    model = ContactCVAE(tiny_config)
+    a = model.sample_z(1000, torch.Generator().manual_seed(3))
+    b = model.sample_z(1000, torch.Generator().manual_seed(3))
+    assert a.shape == (1000, 4) and torch.equal(a, b)
+    assert abs(a.mean().item()) < 0.1 and abs(a.std().item() - 1) < 0.1
+
+
+# ----------------------------------------------------------------------------- loss
+
+
+def test_loss_terms_match_closed_forms():
+    torch.manual_seed(0)
+    logits, target = torch.randn(2, 10, 2), torch.rand(2, 10, 2)
+    mu, logvar = torch.randn(2, 3), torch.randn(2, 3)
+    terms = contact_loss(logits, target, mu, logvar, beta=0.5)
+    p = torch.sigmoid(logits)
+    recon = -(target * p.log() + (1 - target) * (1 - p).log()).mean()
+    var = logvar.exp()
+    kl = (0.5 * (var + mu**2 - 1 - logvar).sum(1)).mean()
+    torch.testing.assert_close(terms.recon, recon)
+    torch.testing.assert_close(terms.kl, kl)
+    torch.testing.assert_close(terms.total, recon + 0.5 * kl)
+    zero = contact_loss(logits, target, torch.zeros(2, 3), torch.zeros(2, 3))
+    assert zero.kl.item() == 0.0
+    with pytest.raises(ValueError, match="shape"):
+        contact_loss(logits, target[:, :5])
+
+
+def test_kl_is_finite_and_every_parameter_gets_a_gradient(tiny_config, scenes):
+    torch.manual_seed(0)
+    model = ContactCVAE(tiny_config)
+    out = model(scenes.xyz, scenes.rgb, scenes.labels)
+    terms = model.loss(out, scenes.labels)
+    assert torch.isfinite(terms.kl) and terms.kl.item() > 0
+    assert terms.recon.item() == pytest.approx(F.binary_cross_entropy_with_logits(out.logits, scenes.labels).item())
+    terms.total.backward()
+    missing = [n for n, p in model.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
+    assert missing == []  # the posterior learns through z, the decoder through the logits
+
+
+# ----------------------------------------------------------------------------- training
+
+
+def _argmax_distance(model, scenes):
+    """Distance from each map's argmax point to the true finger contact: ``[B, 2]`` metres."""
+    model.eval()
+    with torch.no_grad():
+        logits = model(scenes.xyz, scenes.rgb, scenes.labels).logits
+    best = logits.argmax(1)  # [B, 2]
+    points = torch.stack([scenes.xyz[b, best[b]] for b in range(len(best))])
+    return (points - scenes.fingers).norm(dim=-1)
+
+
+@pytest.mark.parametrize("model_cls", [ContactCVAE, Top1Baseline])
+def test_tiny_dataset_overfits(tiny_config, scenes, trainer, model_cls):
+    torch.manual_seed(0)
+    model = model_cls(tiny_config)
+    history = trainer(model, scenes, steps=300, lr=1e-2)
+    assert history[-1] <= 0.1 * history[0], history[::50]
+    # Better than the best constant map, so it used the geometry, not just the label mean ...
+    p = scenes.labels
+    constant = F.binary_cross_entropy(p.mean().expand_as(p), p).item()
+    assert history[-1] < 0.5 * constant
+    # ... and each finger's most probable point is on the right face of the box (4 x 8 cm).
+    assert _argmax_distance(model, scenes).max().item() < 0.045
+
+
+def test_cvae_latent_separates_two_grasp_modes(tiny_config, scene_factory, trainer):
+    """One scene, two successful grasps (x faces, y faces): the CVAE's posterior code picks
+    the mode, which the deterministic Top-1 model cannot do."""
+    one = scene_factory(1)
+    box = one.xyz[0, : one.box[0].sum()]
+    centre = (box.max(0).values + box.min(0).values) / 2
+    y_faces = centre + torch.tensor([[0.0, -0.08, 0.0], [0.0, 0.08, 0.0]])
+    fingers = torch.stack([one.fingers[0], y_faces])
+    xyz, rgb = one.xyz.expand(2, -1, -1).contiguous(), one.rgb.expand(2, -1, -1).contiguous()
+    two = dataclasses.replace(one, xyz=xyz, rgb=rgb, fingers=fingers, box=one.box.expand(2, -1),
+                              labels=contact_labels_batch(xyz, fingers, 0.02))
+    torch.manual_seed(0)
+    model = ContactCVAE(tiny_config)
+    trainer(model, two, steps=300, lr=3e-3)
+    model.eval()
+    with torch.no_grad():
+        own = model(xyz, rgb, two.labels)
+        swapped = model(xyz, rgb, z=own.mu.flip(0))
+    per_row = lambda out: F.binary_cross_entropy_with_logits(out.logits, two.labels, reduction="none").mean((1, 2))
+    assert (per_row(own) < 0.5 * per_row(swapped)).all(), (per_row(own), per_row(swapped))
+    assert _argmax_distance(model, two).max().item() < 0.045
+
+
+def test_same_seed_gives_identical_weights(tiny_config, scenes, trainer):
+    previous = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(True)
+    try:
+        states = []
+        for _ in range(2):
+            torch.manual_seed(123)
+            model = ContactCVAE(tiny_config)
+            trainer(model, scenes, steps=5)
+            states.append(model.state_dict())
+    finally:
+        torch.use_deterministic_algorithms(previous)
+    assert states[0].keys() == states[1].keys()
+    assert all(torch.equal(states[0][k], states[1][k]) for k in states[0])
+    torch.manual_seed(124)
+    other = ContactCVAE(tiny_config)
+    assert not torch.equal(other.state_dict()["decoder.head.1.weight"], states[0]["decoder.head.1.weight"])
+
+
+def test_checkpoint_round_trip(tiny_config, scenes, tmp_path):
+    torch.manual_seed(0)
+    model = ContactCVAE(tiny_config)
+    path = tmp_path / "cvae.pt"
+    torch.save({"config": dataclasses.asdict(tiny_config), "state": model.state_dict()}, path)
+    saved = torch.load(path)
+    cfg = ModelConfig(**saved["config"])
+    assert cfg == tiny_config
+    restored = ContactCVAE(cfg)
+    restored.load_state_dict(saved["state"])
+    z = torch.zeros(4, 4)
+    model.eval(), restored.eval()
+    with torch.no_grad():
+        assert torch.equal(model(scenes.xyz, scenes.rgb, z=z).logits, restored(scenes.xyz, scenes.rgb, z=z).logits)

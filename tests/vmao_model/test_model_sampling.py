@@ -1,0 +1,111 @@
+"""Contact tuples inside the affordance region."""
+
+import itertools
+
+import pytest
+import torch
+
+from vmao_model import ContactCVAE, Top1Baseline, best_distinct_pairs, sample_contact_tuples
+
+
+@pytest.fixture
+def scene(scenes):
+    return scenes.xyz[0], scenes.rgb[0], scenes.box[0]
+
+
+def test_cvae_samples_lie_inside_the_mask(tiny_config, scene):
+    xyz, rgb, mask = scene
+    torch.manual_seed(0)
+    model = ContactCVAE(tiny_config).train()
+    idx, pts = sample_contact_tuples(model, xyz, rgb, mask, k=20, generator=torch.Generator().manual_seed(1),
+                                     decode_batch=6)
+    assert idx.shape == (20, 2) and idx.dtype == torch.long and pts.shape == (20, 2, 3)
+    assert mask[idx].all()
+    assert torch.equal(pts, xyz[idx])
+    assert model.training  # mode restored
+    again, _ = sample_contact_tuples(model, xyz, rgb, mask, k=20, generator=torch.Generator().manual_seed(1))
+    assert torch.equal(idx, again)  # the decode batch does not change the result
+
+
+def test_cvae_picks_the_masked_argmax_of_each_decoded_map(tiny_config, scene):
+    xyz, rgb, mask = scene
+    torch.manual_seed(0)
+    model = ContactCVAE(tiny_config)
+    idx, _ = sample_contact_tuples(model, xyz, rgb, mask, k=3, generator=torch.Generator().manual_seed(5))
+    z = model.sample_z(3, torch.Generator().manual_seed(5))
+    model.eval()
+    with torch.no_grad():
+        logits = model(xyz.expand(3, -1, -1), rgb.expand(3, -1, -1), z=z).logits
+    logits[:, ~mask] = float("-inf")
+    assert torch.equal(idx, logits.argmax(1))
+
+
+def test_top1_returns_the_best_distinct_pairs(tiny_config, scene):
+    xyz, rgb, mask = scene
+    torch.manual_seed(0)
+    model = Top1Baseline(tiny_config)
+    idx, pts = sample_contact_tuples(model, xyz, rgb, mask, k=5)
+    assert idx.shape == (5, 2) and mask[idx].all() and (idx[:, 0] != idx[:, 1]).all()
+    assert len({tuple(r) for r in idx.tolist()}) == 5
+    model.eval()
+    with torch.no_grad():
+        score = torch.nn.functional.logsigmoid(model(xyz[None], rgb[None]).logits[0])
+    inside = torch.nonzero(mask).flatten().tolist()
+    ranked = sorted(((score[i, 0] + score[j, 1]).item(), i, j) for i, j in itertools.permutations(inside, 2))[::-1]
+    assert [tuple(r) for r in idx.tolist()] == [(i, j) for _, i, j in ranked[:5]]
+
+
+def test_best_distinct_pairs_brute_force():
+    torch.manual_seed(0)
+    logits = torch.randn(12, 2)
+    logits[3] = 5.0  # the same point is best for both fingers: must not be paired with itself
+    mask = torch.ones(12, dtype=torch.bool)
+    mask[[0, 7]] = False
+    pairs = best_distinct_pairs(logits, mask, k=10)
+    score = torch.nn.functional.logsigmoid(logits)
+    allowed = [(i, j) for i, j in itertools.permutations(range(12), 2) if mask[i] and mask[j]]
+    ref = sorted(allowed, key=lambda p: -(score[p[0], 0] + score[p[1], 1]).item())[:10]
+    assert [tuple(p) for p in pairs.tolist()] == ref
+    with pytest.raises(ValueError, match="distinct finger pairs"):
+        best_distinct_pairs(logits, torch.eye(12, dtype=torch.bool)[0], k=1)
+
+
+def test_trained_top1_grasps_the_box_faces(tiny_config, scenes, trainer):
+    torch.manual_seed(0)
+    model = Top1Baseline(tiny_config)
+    trainer(model, scenes, steps=200, lr=1e-2)
+    for b in range(len(scenes.xyz)):
+        _, pts = sample_contact_tuples(model, scenes.xyz[b], scenes.rgb[b], scenes.box[b], k=1)
+        assert (pts[0] - scenes.fingers[b]).norm(dim=-1).max() < 0.045
+
+
+@pytest.mark.parametrize(
+    "mutate, match",
+    [
+        (lambda x, r, m, k: (x, r, torch.zeros_like(m), k), "empty"),
+        (lambda x, r, m, k: (x, r, m[:-1], k), "affordance_mask"),
+        (lambda x, r, m, k: (x, r, m.float(), k), "bool"),
+        (lambda x, r, m, k: (x, r[:-1], m, k), "rgb"),
+        (lambda x, r, m, k: (x[None], r, m, k), "xyz"),
+        (lambda x, r, m, k: (x, r, m, 0), "positive int"),
+        (lambda x, r, m, k: (x, r, m, 2.0), "positive int"),
+    ],
+)
+def test_bad_input(tiny_config, scene, mutate, match):
+    model = ContactCVAE(tiny_config)
+    xyz, rgb, mask, k = mutate(*scene, 4)
+    with pytest.raises(ValueError, match=match):
+        sample_contact_tuples(model, xyz, rgb, mask, k)
+
+
+def test_wrong_model_type(scene):
+    with pytest.raises(TypeError, match="ContactCVAE or Top1Baseline"):
+        sample_contact_tuples(torch.nn.Linear(3, 2), *scene, k=1)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_model_with_cpu_inputs(tiny_config, scene):
+    xyz, rgb, mask = scene
+    model = ContactCVAE(tiny_config).cuda()
+    idx, pts = sample_contact_tuples(model, xyz, rgb, mask, k=4, generator=torch.Generator().manual_seed(0))
+    assert idx.device.type == "cpu" and mask[idx].all() and torch.equal(pts, xyz[idx])

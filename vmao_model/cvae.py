@@ -1,0 +1,292 @@
+"""The V-MAO contact model (paper section 3.2, appendix "Neural Network Architecture").
+
+Inputs are one scene per batch row: ``xyz [B, N, 3]`` (metres), ``rgb [B, N, 3]`` (in
+[0, 1]) and, for training, the contact probability map ``contact [B, N, 2]`` (one channel
+per gripper finger, values in [0, 1]; see :mod:`vmao_model.labels`).
+
+- ``F_rgb`` (:class:`PointNetEncoder`): set abstraction levels on xyz + rgb giving
+  ``h1, h2, h3`` (8192 -> 1024 -> 256 -> 64 points by default).
+- ``F_c`` (:class:`PosteriorEncoder`): the same architecture on xyz + rgb + contact, then a
+  global max-pool and an MLP giving ``mu, logvar`` of ``q(z | p_c, p_rgb)``.
+- ``G`` (:class:`ContactDecoder`): ``z`` broadcast to every point of ``h3`` and
+  concatenated; set upconv layers through ``h2``, ``h1`` and up to the input points give
+  logits ``[B, N, 2]``.
+
+:class:`Top1Baseline` is ``F_rgb`` + ``G`` without ``z``: the paper's deterministic baseline,
+the same network the CVAE uses at inference minus the latent code.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .pointnet2 import FeaturePropagation, SAIndices, SetAbstraction, SetUpConv, SharedMLP
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """Architecture and loss settings. Per-level tuples run from the finest level down.
+
+    Radii are in metres and suit a ~1 m tabletop scan of 8192 points (about 1 cm spacing):
+    each ball holds a few tens of points. Scale them with the scene. ``up_*`` entries run in
+    decoder order, coarsest first (h3 -> h2, h2 -> h1, h1 -> input points).
+
+    ``beta`` weighs the KL term against the reconstruction, which is a *mean* over points and
+    channels; ``beta = 1 / (2 N)`` would be the plain ELBO, ``beta = 1`` makes a 16-dim KL
+    outweigh the per-point loss and collapses the posterior. The default 1e-3 sits between.
+    """
+
+    npoints: tuple[int, ...] = (1024, 256, 64)
+    sa_radius: tuple[float, ...] = (0.05, 0.1, 0.2)
+    sa_nsample: tuple[int, ...] = (32, 32, 32)
+    sa_mlps: tuple[tuple[int, ...], ...] = ((32, 32, 64), (64, 64, 128), (128, 128, 256))
+    up_radius: tuple[float, ...] = (0.2, 0.1, 0.05)
+    up_nsample: tuple[int, ...] = (8, 8, 8)
+    up_mlps: tuple[tuple[int, ...], ...] = ((128, 128), (128, 128), (64, 64))
+    up_post_mlps: tuple[tuple[int, ...], ...] = ((128,), (128,), (64,))
+    final_layer: str = "upconv"  # last decoder layer: "upconv" (paper) or "fp" (3-NN interpolation)
+    head_mlp: tuple[int, ...] = (64,)
+    posterior_mlp: tuple[int, ...] = (128,)
+    rgb_channels: int = 3
+    contact_channels: int = 2
+    latent_dim: int = 16
+    beta: float = 1e-3
+    norm: bool = True  # BatchNorm in the shared MLPs
+
+    def __post_init__(self):
+        levels = len(self.npoints)
+        for name in ("sa_radius", "sa_nsample", "sa_mlps", "up_radius", "up_nsample",
+                     "up_mlps", "up_post_mlps"):
+            if len(getattr(self, name)) != levels:
+                raise ValueError(f"ModelConfig.{name} needs {levels} entries (one per level "
+                                 f"of npoints={self.npoints}), got {len(getattr(self, name))}")
+        if list(self.npoints) != sorted(self.npoints, reverse=True):
+            raise ValueError(f"ModelConfig.npoints must decrease, got {self.npoints}")
+        if self.final_layer not in ("upconv", "fp"):
+            raise ValueError(f"ModelConfig.final_layer must be 'upconv' or 'fp', got {self.final_layer!r}")
+        if self.latent_dim < 1:
+            raise ValueError(f"ModelConfig.latent_dim must be >= 1, got {self.latent_dim}")
+
+
+@dataclasses.dataclass
+class ContactOutput:
+    """``logits [B, N, 2]``; ``mu``, ``logvar``, ``z`` are ``[B, latent_dim]`` or None."""
+
+    logits: torch.Tensor
+    mu: torch.Tensor | None = None
+    logvar: torch.Tensor | None = None
+    z: torch.Tensor | None = None
+
+
+@dataclasses.dataclass
+class LossTerms:
+    """Scalar tensors: ``total = recon + beta * kl``."""
+
+    total: torch.Tensor
+    recon: torch.Tensor
+    kl: torch.Tensor
+
+
+@dataclasses.dataclass
+class Level:
+    """One level of the point hierarchy: ``xyz [B, S, 3]``, ``features [B, S, C]``."""
+
+    xyz: torch.Tensor
+    features: torch.Tensor
+
+
+class PointNetEncoder(nn.Module):
+    """Set abstraction stack: ``xyz [B, N, 3]``, ``features [B, N, C]`` -> levels 0..L.
+
+    Level 0 is the input itself; level ``l`` holds ``npoints[l-1]`` points with
+    ``sa_mlps[l-1][-1]`` channels (``h_l`` in the paper).
+    """
+
+    def __init__(self, in_channels: int, cfg: ModelConfig):
+        super().__init__()
+        self.layers = nn.ModuleList()
+        for npoint, radius, nsample, mlp in zip(cfg.npoints, cfg.sa_radius, cfg.sa_nsample, cfg.sa_mlps):
+            self.layers.append(SetAbstraction(npoint, radius, nsample, in_channels, mlp, cfg.norm))
+            in_channels = self.layers[-1].out_channels
+        self.out_channels = in_channels
+
+    def forward(self, xyz: torch.Tensor, features: torch.Tensor,
+                indices: list[SAIndices] | None = None) -> tuple[list[Level], list[SAIndices]]:
+        """Pass ``indices`` from another encoder on the same ``xyz`` to skip FPS and ball query."""
+        levels, used = [Level(xyz, features)], []
+        for i, layer in enumerate(self.layers):
+            xyz, features, idx = layer(xyz, features, None if indices is None else indices[i])
+            levels.append(Level(xyz, features))
+            used.append(idx)
+        return levels, used
+
+
+class PosteriorEncoder(nn.Module):
+    """``F_c``: xyz + rgb + contact -> ``mu, logvar`` ``[B, latent_dim]`` via global max-pool."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.encoder = PointNetEncoder(cfg.rgb_channels + cfg.contact_channels, cfg)
+        self.mlp = SharedMLP(self.encoder.out_channels, cfg.posterior_mlp, norm=False)
+        self.out = nn.Linear(self.mlp.out_channels, 2 * cfg.latent_dim)
+
+    def forward(self, xyz: torch.Tensor, rgb: torch.Tensor, contact: torch.Tensor,
+                indices: list[SAIndices] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        levels, _ = self.encoder(xyz, torch.cat([rgb, contact], dim=-1), indices)
+        pooled = levels[-1].features.max(dim=1).values  # [B, C3]
+        mu, logvar = self.out(self.mlp(pooled)).chunk(2, dim=-1)
+        return mu, logvar
+
+
+class ContactDecoder(nn.Module):
+    """``G``: levels 0..L (+ ``z [B, latent_dim]``) -> logits ``[B, N, contact_channels]``.
+
+    ``z`` is broadcast to every point of the coarsest level and concatenated to its
+    features; each up layer then moves features from level ``l+1`` to level ``l`` with the
+    level-``l`` features as skip (the RGB values at level 0). ``latent_dim = 0`` gives the
+    Top-1 decoder.
+    """
+
+    def __init__(self, cfg: ModelConfig, latent_dim: int):
+        super().__init__()
+        self.latent_dim = latent_dim
+        level_channels = [cfg.rgb_channels] + [mlp[-1] for mlp in cfg.sa_mlps]
+        src = level_channels[-1] + latent_dim
+        self.ups = nn.ModuleList()
+        for i, target in enumerate(reversed(range(len(cfg.npoints)))):
+            skip = level_channels[target]
+            if target == 0 and cfg.final_layer == "fp":
+                up = FeaturePropagation(src, skip, cfg.up_post_mlps[i], cfg.norm)
+            else:
+                up = SetUpConv(cfg.up_radius[i], cfg.up_nsample[i], src, skip,
+                               cfg.up_mlps[i], cfg.up_post_mlps[i], cfg.norm)
+            self.ups.append(up)
+            src = up.out_channels
+        self.head = nn.Sequential(SharedMLP(src, cfg.head_mlp, cfg.norm),
+                                  nn.Linear(cfg.head_mlp[-1] if cfg.head_mlp else src,
+                                            cfg.contact_channels))
+
+    def neighbours(self, levels: list[Level]) -> list[torch.Tensor]:
+        """Neighbour indices of every up layer; reusable across several ``z`` for one scene."""
+        L = len(levels) - 1
+        return [up.neighbours(levels[L - i].xyz, levels[L - i - 1].xyz) for i, up in enumerate(self.ups)]
+
+    def forward(self, levels: list[Level], z: torch.Tensor | None = None,
+                neighbours: list[torch.Tensor] | None = None) -> torch.Tensor:
+        L = len(levels) - 1
+        top = levels[L].features  # [B, S_L, C_L]
+        if self.latent_dim:
+            if z is None or z.shape != (top.shape[0], self.latent_dim):
+                raise ValueError(f"decoder needs z of shape {(top.shape[0], self.latent_dim)}, "
+                                 f"got {None if z is None else tuple(z.shape)}")
+            top = torch.cat([top, z.unsqueeze(1).expand(-1, top.shape[1], -1)], dim=-1)
+        x = top
+        for i, up in enumerate(self.ups):
+            src, dst = levels[L - i], levels[L - i - 1]
+            x = up(src.xyz, x, dst.xyz, dst.features, None if neighbours is None else neighbours[i])
+        return self.head(x)
+
+
+def contact_loss(logits: torch.Tensor, target: torch.Tensor, mu: torch.Tensor | None = None,
+                 logvar: torch.Tensor | None = None, beta: float = 1.0) -> LossTerms:
+    """Reconstruction + beta * KL.
+
+    ``logits``, ``target`` ``[B, N, C]`` (target probabilities in [0, 1]): binary cross-entropy
+    with logits, mean over batch, points and channels. ``mu``, ``logvar`` ``[B, D]``:
+    ``KL(N(mu, sigma^2) || N(0, I))`` summed over latent dims, mean over the batch; zero
+    when they are None (Top-1).
+    """
+    if logits.shape != target.shape:
+        raise ValueError(f"logits {tuple(logits.shape)} and target {tuple(target.shape)} differ in shape")
+    recon = F.binary_cross_entropy_with_logits(logits, target.to(logits.dtype))
+    if mu is None:
+        kl = logits.new_zeros(())
+    else:
+        kl = (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp()).sum(-1)).mean()
+    return LossTerms(total=recon + beta * kl, recon=recon, kl=kl)
+
+
+class _ContactNet(nn.Module):
+    """What both models share: the geometry encoder ``F_rgb``, the decoder ``G``, the loss."""
+
+    def __init__(self, cfg: ModelConfig, latent_dim: int):
+        super().__init__()
+        self.cfg = cfg
+        self.latent_dim = latent_dim
+        self.encoder = PointNetEncoder(cfg.rgb_channels, cfg)
+        self.decoder = ContactDecoder(cfg, latent_dim)
+
+    def check_inputs(self, xyz: torch.Tensor, rgb: torch.Tensor, contact: torch.Tensor | None) -> None:
+        """Raise ValueError unless ``xyz [B, N, 3]``, ``rgb [B, N, 3]``, ``contact [B, N, 2]`` or None."""
+        if xyz.dim() != 3 or xyz.shape[-1] != 3:
+            raise ValueError(f"xyz must be [B, N, 3], got {tuple(xyz.shape)}")
+        B, N, _ = xyz.shape
+        if rgb.shape != (B, N, self.cfg.rgb_channels):
+            raise ValueError(f"rgb must be {[B, N, self.cfg.rgb_channels]}, got {list(rgb.shape)}")
+        if contact is not None and contact.shape != (B, N, self.cfg.contact_channels):
+            raise ValueError(f"contact must be {[B, N, self.cfg.contact_channels]}, got {list(contact.shape)}")
+        if N < self.cfg.npoints[0]:
+            raise ValueError(f"point cloud has {N} points, fewer than npoints[0]={self.cfg.npoints[0]}")
+
+    def encode(self, xyz: torch.Tensor, rgb: torch.Tensor) -> tuple[list[Level], list[SAIndices]]:
+        """``F_rgb``: levels 0..L (``h1..hL`` are levels 1..L) and the sampling indices."""
+        return self.encoder(xyz, rgb)
+
+    def loss(self, out: ContactOutput, target: torch.Tensor) -> LossTerms:
+        """:func:`contact_loss` with this model's ``beta``; ``target [B, N, 2]`` in [0, 1]."""
+        return contact_loss(out.logits, target, out.mu, out.logvar, self.cfg.beta)
+
+
+class Top1Baseline(_ContactNet):
+    """Deterministic baseline: ``F_rgb`` + ``G`` without latent code."""
+
+    def __init__(self, cfg: ModelConfig = ModelConfig()):
+        super().__init__(cfg, latent_dim=0)
+
+    def forward(self, xyz: torch.Tensor, rgb: torch.Tensor, contact: torch.Tensor | None = None,
+                z: torch.Tensor | None = None) -> ContactOutput:
+        """``contact`` is accepted (and ignored) so both models train with the same loop."""
+        if z is not None:
+            raise ValueError("Top1Baseline has no latent code; pass z=None")
+        self.check_inputs(xyz, rgb, contact)
+        levels, _ = self.encode(xyz, rgb)
+        return ContactOutput(logits=self.decoder(levels))
+
+
+class ContactCVAE(_ContactNet):
+    """V-MAO CVAE: ``F_rgb``, posterior ``F_c`` and decoder ``G`` conditioned on ``z``."""
+
+    def __init__(self, cfg: ModelConfig = ModelConfig()):
+        super().__init__(cfg, latent_dim=cfg.latent_dim)
+        self.posterior = PosteriorEncoder(cfg)
+
+    def sample_z(self, batch: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Prior samples ``z ~ N(0, I)``: ``[batch, latent_dim]`` on the model's device.
+
+        Drawn on the generator's device (so a CPU generator works for a CUDA model), then moved.
+        """
+        device = next(self.parameters()).device
+        draw_on = generator.device if generator is not None else device
+        return torch.randn(batch, self.latent_dim, generator=generator, device=draw_on).to(device)
+
+    def forward(self, xyz: torch.Tensor, rgb: torch.Tensor, contact: torch.Tensor | None = None,
+                z: torch.Tensor | None = None) -> ContactOutput:
+        """Decode from, in order of precedence: the given ``z``; the posterior of ``contact``
+        (reparameterised sample in training mode, its mean in eval mode); the prior.
+
+        ``mu``/``logvar`` are returned whenever ``contact`` is given, so the loss has its KL.
+        """
+        self.check_inputs(xyz, rgb, contact)
+        levels, indices = self.encode(xyz, rgb)
+        mu = logvar = None
+        if contact is not None:
+            mu, logvar = self.posterior(xyz, rgb, contact, indices)
+            if z is None:
+                z = mu + torch.randn_like(mu) * (0.5 * logvar).exp() if self.training else mu
+        elif z is None:
+            z = self.sample_z(xyz.shape[0])
+        return ContactOutput(logits=self.decoder(levels, z), mu=mu, logvar=logvar, z=z)

@@ -1,0 +1,107 @@
+"""Contact tuples from a trained model, restricted to the expert-defined affordance region.
+
+The planner asks for K candidate grasps and tries them in turn (paper section 3.3: "the
+framework will iteratively sample contact point distributions ... multiple times").
+
+- :class:`~vmao_model.cvae.ContactCVAE`: K latent codes ``z ~ N(0, I)``, one decoded map each;
+  per map and finger, the most probable point inside the affordance region. Rows can repeat
+  when two codes decode to the same argmax, and the two fingers of a row are chosen
+  independently, as in the paper.
+- :class:`~vmao_model.cvae.Top1Baseline`: one deterministic map. Returning K copies of its
+  argmax would give a planner nothing to retry with, so it returns the K best *distinct*
+  pairs ``(i, j)``, ``i != j``, ranked by ``log p1(i) + log p2(j)`` (independent fingers). Row 0
+  is the paper's Top-1 grasp (unless both fingers' argmax fall on the same point, which
+  no gripper can realise).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from .cvae import ContactCVAE, Level, Top1Baseline
+
+
+def _check(xyz: torch.Tensor, rgb: torch.Tensor, mask: torch.Tensor, k: int) -> None:
+    if xyz.dim() != 2 or xyz.shape[1] != 3:
+        raise ValueError(f"sample_contact_tuples: xyz must be [N, 3], got {tuple(xyz.shape)}")
+    N = xyz.shape[0]
+    if rgb.dim() != 2 or rgb.shape[0] != N:
+        raise ValueError(f"sample_contact_tuples: rgb must be [N={N}, C], got {tuple(rgb.shape)}")
+    if mask.shape != (N,) or mask.dtype != torch.bool:
+        raise ValueError(f"sample_contact_tuples: affordance_mask must be a bool tensor of shape "
+                         f"[{N}], got {mask.dtype} {tuple(mask.shape)}")
+    if not bool(mask.any()):
+        raise ValueError("sample_contact_tuples: affordance_mask is empty; no point may be grasped")
+    if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+        raise ValueError(f"sample_contact_tuples: k must be a positive int, got {k!r}")
+
+
+def best_distinct_pairs(logits: torch.Tensor, mask: torch.Tensor, k: int) -> torch.Tensor:
+    """The ``k`` best pairs of distinct points: ``logits [N, 2]``, ``mask [N]`` -> ``[k, 2]``.
+
+    Exact without scoring all N^2 pairs: a pair among the k best with ``i != j`` must have
+    ``i`` among finger 1's k+1 best points (else k+1 better ``i'`` paired with the same ``j``
+    give at least k better valid pairs), and likewise for ``j``.
+    """
+    m = int(mask.sum())
+    if m * (m - 1) < k:
+        raise ValueError(f"best_distinct_pairs: the affordance region has {m} points, "
+                         f"fewer than the {k} distinct finger pairs asked for")
+    score = F.logsigmoid(logits.float()).masked_fill(~mask.unsqueeze(-1), float("-inf"))
+    c = min(k + 1, m)
+    v1, i1 = score[:, 0].topk(c)
+    v2, i2 = score[:, 1].topk(c)
+    pair = (v1.unsqueeze(1) + v2.unsqueeze(0)).masked_fill(i1.unsqueeze(1) == i2.unsqueeze(0), float("-inf"))
+    flat = pair.flatten().topk(k).indices
+    return torch.stack([i1[flat // c], i2[flat % c]], dim=-1)
+
+
+@torch.no_grad()
+def sample_contact_tuples(
+    model: ContactCVAE | Top1Baseline,
+    xyz: torch.Tensor,
+    rgb: torch.Tensor,
+    affordance_mask: torch.Tensor,
+    k: int,
+    generator: torch.Generator | None = None,
+    decode_batch: int = 8,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """K contact tuples for one scene.
+
+    ``xyz [N, 3]``, ``rgb [N, 3]``, ``affordance_mask [N]`` (bool) -> ``indices [K, 2]`` (long,
+    into the scan) and ``points [K, 2, 3]`` (``xyz[indices]``), on ``xyz``'s device. Every
+    index lies inside the mask. The model runs in eval mode (restored afterwards); the CVAE
+    encodes the scene once and decodes ``decode_batch`` latent codes at a time. ``generator``
+    draws the CVAE's codes (unused for Top-1).
+    """
+    if not isinstance(model, (ContactCVAE, Top1Baseline)):
+        raise TypeError(f"sample_contact_tuples: expected ContactCVAE or Top1Baseline, got {type(model).__name__}")
+    xyz, rgb, mask = torch.as_tensor(xyz), torch.as_tensor(rgb), torch.as_tensor(affordance_mask)
+    _check(xyz, rgb, mask, k)
+    device = next(model.parameters()).device
+    was_training = model.training
+    model.eval()
+    try:
+        xyz_b = xyz.to(device, torch.float32).unsqueeze(0)
+        rgb_b = rgb.to(device, torch.float32).unsqueeze(0)
+        model.check_inputs(xyz_b, rgb_b, None)
+        mask_d = mask.to(device)
+        levels, _ = model.encode(xyz_b, rgb_b)
+        if isinstance(model, Top1Baseline):
+            indices = best_distinct_pairs(model.decoder(levels)[0], mask_d, k)
+        else:
+            z = model.sample_z(k, generator)
+            neighbours = model.decoder.neighbours(levels)
+            chunks = []
+            for zc in z.split(decode_batch):
+                b = zc.shape[0]
+                levels_b = [Level(l.xyz.expand(b, -1, -1), l.features.expand(b, -1, -1)) for l in levels]
+                logits = model.decoder(levels_b, zc, [n.expand(b, -1, -1) for n in neighbours])
+                logits = logits.masked_fill(~mask_d.view(1, -1, 1), float("-inf"))
+                chunks.append(logits.argmax(dim=1))  # [b, 2]
+            indices = torch.cat(chunks)
+    finally:
+        model.train(was_training)
+    indices = indices.to(xyz.device)
+    return indices, xyz[indices]
