@@ -48,8 +48,9 @@ def emit(obj: dict, as_json: bool, text: str | None = None) -> None:
 
 
 def progress() -> Progress:
+    """A rich progress bar on stderr, shown when stderr is a terminal (logs and --json stay clean)."""
     return Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                    TimeElapsedColumn(), console=err, transient=False)
+                    TimeElapsedColumn(), console=err, transient=False, disable=not err.is_terminal)
 
 
 def _split(values: list[str] | None) -> tuple[str, ...]:
