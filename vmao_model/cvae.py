@@ -131,8 +131,10 @@ class PosteriorEncoder(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.encoder = PointNetEncoder(cfg.rgb_channels + cfg.contact_channels, cfg)
-        self.mlp = SharedMLP(self.encoder.out_channels, cfg.posterior_mlp, norm=False)
-        self.out = nn.Linear(self.mlp.out_channels, 2 * cfg.latent_dim)
+        self.mlp = (SharedMLP(self.encoder.out_channels, cfg.posterior_mlp, norm=False)
+                    if cfg.posterior_mlp else nn.Identity())
+        width = cfg.posterior_mlp[-1] if cfg.posterior_mlp else self.encoder.out_channels
+        self.out = nn.Linear(width, 2 * cfg.latent_dim)
 
     def forward(self, xyz: torch.Tensor, rgb: torch.Tensor, contact: torch.Tensor,
                 indices: list[SAIndices] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -166,9 +168,9 @@ class ContactDecoder(nn.Module):
                                cfg.up_mlps[i], cfg.up_post_mlps[i], cfg.norm)
             self.ups.append(up)
             src = up.out_channels
-        self.head = nn.Sequential(SharedMLP(src, cfg.head_mlp, cfg.norm),
-                                  nn.Linear(cfg.head_mlp[-1] if cfg.head_mlp else src,
-                                            cfg.contact_channels))
+        hidden = [SharedMLP(src, cfg.head_mlp, cfg.norm)] if cfg.head_mlp else []
+        self.head = nn.Sequential(*hidden, nn.Linear(cfg.head_mlp[-1] if cfg.head_mlp else src,
+                                                     cfg.contact_channels))
 
     def neighbours(self, levels: list[Level]) -> list[torch.Tensor]:
         """Neighbour indices of every up layer; reusable across several ``z`` for one scene."""

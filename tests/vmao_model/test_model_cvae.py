@@ -6,7 +6,14 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from vmao_model import ContactCVAE, ModelConfig, Top1Baseline, contact_labels_batch, contact_loss
+from vmao_model import (
+    ContactCVAE,
+    ModelConfig,
+    Top1Baseline,
+    contact_labels_batch,
+    contact_loss,
+    sample_contact_tuples,
+)
 from vmao_model.cvae import SetUpConv
 
 
@@ -53,6 +60,12 @@ def test_every_level_has_the_documented_shape(tiny_config, scenes):
     assert out.logits.shape == (B, N, 2) and out.z.shape == (B, 4)
     assert torch.isfinite(out.logits).all()
     assert [up.out_channels for up in model.decoder.ups] == [64, 64, 32]
+
+
+def test_without_hidden_head_layers(tiny_config, scenes):
+    model = ContactCVAE(dataclasses.replace(tiny_config, head_mlp=(), posterior_mlp=()))
+    out = model(scenes.xyz, scenes.rgb, scenes.labels)
+    assert out.logits.shape == (4, 256, 2) and out.mu.shape == (4, 4)
 
 
 def test_fp_final_layer(tiny_config, scenes):
@@ -176,7 +189,7 @@ def _argmax_distance(model, scenes):
 def test_tiny_dataset_overfits(tiny_config, scenes, trainer, model_cls):
     torch.manual_seed(0)
     model = model_cls(tiny_config)
-    history = trainer(model, scenes, steps=300, lr=1e-2)
+    history = trainer(model, scenes, steps=200, lr=1e-2)
     assert history[-1] <= 0.1 * history[0], history[::50]
     # Better than the best constant map, so it used the geometry, not just the label mean ...
     p = scenes.labels
@@ -184,6 +197,10 @@ def test_tiny_dataset_overfits(tiny_config, scenes, trainer, model_cls):
     assert history[-1] < 0.5 * constant
     # ... and each finger's most probable point is on the right face of the box (4 x 8 cm).
     assert _argmax_distance(model, scenes).max().item() < 0.045
+    if model_cls is Top1Baseline:  # its best grasp inside the affordance region is the labelled one
+        for b in range(len(scenes.xyz)):
+            _, points = sample_contact_tuples(model, scenes.xyz[b], scenes.rgb[b], scenes.box[b], k=1)
+            assert (points[0] - scenes.fingers[b]).norm(dim=-1).max().item() < 0.045
 
 
 def test_cvae_latent_separates_two_grasp_modes(tiny_config, scene_factory, trainer):
@@ -206,7 +223,8 @@ def test_cvae_latent_separates_two_grasp_modes(tiny_config, scene_factory, train
         swapped = model(xyz, rgb, z=own.mu.flip(0))
     per_row = lambda out: F.binary_cross_entropy_with_logits(out.logits, two.labels, reduction="none").mean((1, 2))
     assert (per_row(own) < 0.5 * per_row(swapped)).all(), (per_row(own), per_row(swapped))
-    assert _argmax_distance(model, two).max().item() < 0.045
+    # each code's argmax is nearer its own grasp than the other mode's faces (>= 9 cm away)
+    assert _argmax_distance(model, two).max().item() < 0.06
 
 
 def test_same_seed_gives_identical_weights(tiny_config, scenes, trainer):

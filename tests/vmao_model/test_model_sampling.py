@@ -70,15 +70,6 @@ def test_best_distinct_pairs_brute_force():
         best_distinct_pairs(logits, torch.eye(12, dtype=torch.bool)[0], k=1)
 
 
-def test_trained_top1_grasps_the_box_faces(tiny_config, scenes, trainer):
-    torch.manual_seed(0)
-    model = Top1Baseline(tiny_config)
-    trainer(model, scenes, steps=200, lr=1e-2)
-    for b in range(len(scenes.xyz)):
-        _, pts = sample_contact_tuples(model, scenes.xyz[b], scenes.rgb[b], scenes.box[b], k=1)
-        assert (pts[0] - scenes.fingers[b]).norm(dim=-1).max() < 0.045
-
-
 @pytest.mark.parametrize(
     "mutate, match",
     [
