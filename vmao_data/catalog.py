@@ -25,6 +25,7 @@ import trimesh
 from vmao_data.errors import AssetError
 
 BASE_RPY = (math.pi / 2, 0.0, -math.pi / 2)  # as in real PartNet-Mobility URDFs
+MIN_SPREAD_DEG = 30.0  # pliers: smallest angle between the two halves
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,7 +81,8 @@ def _pliers(name: str, stand_in: str, seed: int, handle_len: float, jaw_len: flo
             parent=None if k == 0 else 0,
             axis_origin=(0.0, 0.0, 0.0),
             axis_direction=(0.0, 1.0, 0.0),
-            limit_deg=(-25.0, 25.0),
+            # The handles stay at least MIN_SPREAD_DEG apart, so a finger fits between them.
+            limit_deg=(-15.0, spread_deg - MIN_SPREAD_DEG),  # +q turns the child half towards the root half
         ))
     return CatalogObject(name, "Pliers", stand_in, tuple(halves), real_size_m)
 
@@ -143,9 +145,9 @@ def catalog_objects(seed: int = 0) -> dict[str, tuple[CatalogObject, dict[str, f
     """The seven built-in objects, keyed by name, each with its per-piece pitch (radians about x)."""
     objs: dict[str, tuple[CatalogObject, dict[str, float]]] = {}
     for name, stand_in, k, hl, jl, w, spread, rgb, size in (
-        ("pliers_a", "100144", 0, 0.60, 0.30, 0.08, 12.0, (0.80, 0.10, 0.10), 0.19),
-        ("pliers_b", "100182", 1, 0.55, 0.22, 0.10, 16.0, (0.10, 0.30, 0.80), 0.17),
-        ("pliers_c", "102285", 2, 0.70, 0.35, 0.07, 10.0, (0.95, 0.55, 0.05), 0.23),
+        ("pliers_a", "100144", 0, 0.60, 0.30, 0.08, 50.0, (0.80, 0.10, 0.10), 0.19),
+        ("pliers_b", "100182", 1, 0.55, 0.22, 0.10, 56.0, (0.10, 0.30, 0.80), 0.17),
+        ("pliers_c", "102285", 2, 0.70, 0.35, 0.07, 46.0, (0.95, 0.55, 0.05), 0.23),
     ):
         objs[name] = (_pliers(name, stand_in, seed * 100 + k, hl, jl, w, spread, rgb, size), {})
     for name, stand_in, k, width, depth, thick, open_deg, rgb, size in (
