@@ -13,7 +13,7 @@ from pathlib import Path
 
 import benchmarks
 
-MODULES = ("assets", "scan", "control", "explore", "model")
+MODULES = ("assets", "scan", "control", "dataset", "explore", "model")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -143,6 +143,232 @@ def assets_show(name: str, assets: Path = typer.Option(DEFAULT_ASSETS, help="Bui
     emit(s, as_json, json.dumps(s, indent=2))
 
 
+# ---------------------------------------------------------------- vmao-data dataset ...
+
+dataset_app = typer.Typer(no_args_is_help=True, help="Versioned contact datasets (Zarr v3 in Icechunk). "
+                          "PATH is a folder or s3://bucket/prefix (AWS_* environment variables: endpoint, "
+                          "region, keys); PATH@TAG is a frozen version.")
+app.add_typer(dataset_app, name="dataset")
+
+
+@dataset_app.callback()
+def _dataset_logs() -> None:
+    """Icechunk warns on every open of a local repository that it is single-writer; vmao funnels all
+    commits through one writer, so keep stderr to errors (set ICECHUNK_LOG to see everything)."""
+    import os
+
+    import icechunk
+
+    if "ICECHUNK_LOG" not in os.environ:
+        icechunk.set_logs_filter("error")
+
+
+def _commit_row(c) -> dict:
+    return {"snapshot_id": c.snapshot_id, "parent_id": c.parent_id, "written_at": c.written_at,
+            "message": c.message, "metadata": c.metadata}
+
+
+@dataset_app.command("info")
+@cli_errors
+def dataset_info(spec: str = typer.Argument(..., metavar="PATH[@TAG]"),
+                 as_json: bool = typer.Option(False, "--json")):
+    """Episodes, successes, causes, config, schema version, snapshot id and content hash."""
+    from vmao_data.dataset import open_dataset
+
+    s = open_dataset(spec).summary(with_hash=True)
+    text = (f"{s['location']}@{s['ref']}  snapshot {s['snapshot_id']}  schema {s['schema_version']}\n"
+            f"episodes {s['episodes']}  successes {s['successes']}  tags {', '.join(s['tags']) or '-'}\n"
+            f"causes   {', '.join(f'{k}={v}' for k, v in s['causes'].items() if v) or '-'}\n"
+            f"config   {json.dumps(s['config'], sort_keys=True)}\n"
+            f"content  {s['content_hash']}")
+    emit(s, as_json, text)
+
+
+@dataset_app.command("log")
+@cli_errors
+def dataset_log(spec: str = typer.Argument(..., metavar="PATH[@TAG]"),
+                as_json: bool = typer.Option(False, "--json")):
+    """Commits, newest first, with their provenance metadata."""
+    from vmao_data.dataset import open_dataset
+
+    ds = open_dataset(spec)
+    commits = [_commit_row(c) for c in ds.log()]
+    emit({"location": ds.location, "ref": ds.ref, "commits": commits}, as_json,
+         "\n".join(f"{c['snapshot_id']}  {c['written_at'][:19]}  {c['message']}" for c in commits))
+
+
+@dataset_app.command("tags")
+@cli_errors
+def dataset_tags(path: str = typer.Argument(..., metavar="PATH"), as_json: bool = typer.Option(False, "--json")):
+    """Tags (frozen versions) and their snapshots."""
+    from vmao_data.dataset import open_dataset
+
+    ds = open_dataset(path)
+    tags = [{"name": t, "snapshot_id": sid} for t, sid in ds.tags().items()]
+    emit({"location": ds.location, "tags": tags}, as_json,
+         "\n".join(f"{t['name']:20s} {t['snapshot_id']}" for t in tags) or f"no tags in {ds.location}")
+
+
+@dataset_app.command("tag")
+@cli_errors
+def dataset_tag(spec: str = typer.Argument(..., metavar="PATH[@VERSION]"), name: str = typer.Argument(...),
+                as_json: bool = typer.Option(False, "--json")):
+    """Freeze the current version (or PATH@VERSION) as NAME; tags are immutable."""
+    from vmao_data.dataset import open_dataset
+
+    ds = open_dataset(spec)
+    sid = ds.tag(name)
+    emit({"location": ds.location, "tag": name, "snapshot_id": sid, "episodes": len(ds)}, as_json,
+         f"tagged {ds.location}@{name} = snapshot {sid} ({len(ds)} episodes)")
+
+
+@dataset_app.command("diff")
+@cli_errors
+def dataset_diff(a: str = typer.Argument(..., metavar="PATH@A"), b: str = typer.Argument(..., metavar="PATH@B"),
+                 as_json: bool = typer.Option(False, "--json")):
+    """Episodes added, removed and changed from version A to version B."""
+    import dataclasses
+
+    from vmao_data.dataset import diff_datasets, open_dataset
+
+    d = dataclasses.asdict(diff_datasets(open_dataset(a), open_dataset(b)))
+    emit(d, as_json, f"{d['a']} -> {d['b']}: +{len(d['added'])} -{len(d['removed'])} ~{len(d['changed'])}"
+                     + "".join(f"\nconfig {c}" for c in d["config_changes"]))
+
+
+@dataset_app.command("verify")
+@cli_errors
+def dataset_verify(spec: str = typer.Argument(..., metavar="PATH[@TAG]"),
+                   as_json: bool = typer.Option(False, "--json")):
+    """Re-read every chunk and compare with the checksums recorded at write time (exit 2 when corrupt)."""
+    import dataclasses
+
+    from vmao_data.dataset import CorruptDatasetError, open_dataset
+
+    ds = open_dataset(spec)
+    report = ds.verify()
+    out = {"location": ds.location, "ref": ds.ref, "snapshot_id": ds.snapshot_id, **dataclasses.asdict(report)}
+    emit(out, as_json, None if not report.ok else f"{ds.location}@{ds.ref}: {report.summary()}")
+    if not report.ok:
+        raise CorruptDatasetError(f"{ds.location}@{ds.ref}: {report.summary()}")
+
+
+@dataset_app.command("index")
+@cli_errors
+def dataset_index(spec: str = typer.Argument(..., metavar="PATH[@TAG]"),
+                  out: Path = typer.Option(..., "--out", help="Parquet file to write."),
+                  as_json: bool = typer.Option(False, "--json")):
+    """The episode table (one row per episode, scalar columns) as Parquet."""
+    from vmao_data.dataset import open_dataset
+
+    ds = open_dataset(spec)
+    table = ds.index(out)
+    emit({"location": ds.location, "ref": ds.ref, "snapshot_id": ds.snapshot_id, "out": str(out),
+          "rows": table.num_rows, "columns": table.column_names}, as_json,
+         f"wrote {out} ({table.num_rows} episodes, {table.num_columns} columns)")
+
+
+@dataset_app.command("export")
+@cli_errors
+def dataset_export(spec: str = typer.Argument(..., metavar="PATH@TAG"), file: Path = typer.Argument(...),
+                   as_json: bool = typer.Option(False, "--json")):
+    """One shareable bundle file of a frozen version, with a checksum manifest inside."""
+    from vmao_data.dataset import DatasetError, open_dataset, split_ref
+
+    location, tag = split_ref(spec)
+    if tag is None:
+        raise DatasetError(f"export needs a frozen version: PATH@TAG, got {spec!r}")
+    info = open_dataset(location).export(tag, file)
+    emit(info, as_json, f"wrote {file} ({info['episodes']} episodes, sha256 {info['sha256']})")
+
+
+@dataset_app.command("import")
+@cli_errors
+def dataset_import(file: Path = typer.Argument(...), path: str = typer.Argument(..., metavar="PATH"),
+                   as_json: bool = typer.Option(False, "--json")):
+    """Verify a bundle (every file and chunk), then create the dataset at PATH."""
+    from vmao_data.dataset import import_bundle
+
+    ds = import_bundle(file, path)
+    s = ds.summary(with_hash=True)
+    emit(s, as_json, f"imported {file} -> {ds.location} ({s['episodes']} episodes, tags {', '.join(s['tags'])}, "
+                     f"content {s['content_hash']})")
+
+
+@app.command("scan")
+@cli_errors
+def scan_cmd(
+    asset: str = typer.Option(..., help="Built asset name, e.g. pliers_a."),
+    robot: str = typer.Option("sawyer", help="sawyer | panda."),
+    arms: int = typer.Option(2, help="Number of arms: 2, or 3 for the three-part object."),
+    seed: int = typer.Option(0, help="Scene seed (object pose, joints, goal)."),
+    out: Path = typer.Option(Path("scan.npz"), help="Output npz."),
+    rrd: Optional[Path] = typer.Option(None, help="Also write a Rerun recording (cloud and camera images)."),
+    assets: Path = typer.Option(DEFAULT_ASSETS, help="Built assets folder."),
+    points: int = typer.Option(8192, help="Points after farthest point sampling."),
+    cameras: int = typer.Option(4, help="RGB-D cameras around the object."),
+    width: int = typer.Option(640, help="Image width."),
+    height: int = typer.Option(480, help="Image height."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+):
+    """Multi-view RGB-D scan of a scene -> fused, labelled point cloud (npz), optionally a Rerun file."""
+    from vmao_data.manifest import sha256_file
+    from vmao_data.scan import ScanConfig, check_writable, scan_scene, write_rerun
+    from vmao_data.scene import SceneConfig, build_scene
+
+    check_writable(out)
+    if rrd is not None:
+        check_writable(rrd)
+    scene = build_scene(SceneConfig(asset=asset, assets_dir=assets, robot=robot, n_arms=arms, seed=seed,
+                                    n_cameras=cameras))
+    scan = scan_scene(scene, ScanConfig(width=width, height=height, n_points=points, keep_images=rrd is not None))
+    scan.save(out)
+    if rrd is not None:
+        write_rerun(scan, rrd)
+    counts = {n: int((scan.part == i).sum()) for i, n in enumerate(scan.part_names)}
+    result = {"out": str(out), "sha256": sha256_file(out), "rrd": str(rrd) if rrd else None, "asset": asset,
+              "robot": robot, "arms": arms, "seed": seed, "points": int(len(scan.xyz)), "part_points": counts,
+              "background_points": int((scan.part < 0).sum()), "mesh_points": int(scan.from_mesh.sum()),
+              "affordance_points": int(scan.affordance.sum()),
+              "timings_s": {k: round(v, 4) if isinstance(v, float) else v for k, v in scan.timings.items()}}
+    emit(result, as_json, f"scan {asset} seed {seed}: {len(scan.xyz)} points -> {out} "
+                          f"({scan.timings['total']:.2f} s: render {scan.timings['render']:.2f}, "
+                          f"fuse {scan.timings['fuse']:.2f}, sample {scan.timings['sample']:.2f})")
+
+
+@app.command("render-pose-data")
+@cli_errors
+def render_pose_data_cmd(
+    asset: str = typer.Option(..., help="Built asset name, e.g. pliers_a."),
+    out: Path = typer.Option(..., help="Output folder (BOP layout); rerun to resume."),
+    images: int = typer.Option(100, help="Total number of frames."),
+    robot: str = typer.Option("sawyer", help="sawyer | panda."),
+    arms: int = typer.Option(2, help="Number of arms: 2, or 3 for the three-part object."),
+    seed: int = typer.Option(0, help="Dataset seed (each frame draws from [seed, frame])."),
+    assets: Path = typer.Option(DEFAULT_ASSETS, help="Built assets folder."),
+    width: int = typer.Option(640, help="Image width."),
+    height: int = typer.Option(480, help="Image height."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+):
+    """DenseFusion training data: RGB, depth, per-part masks and 6D poses in the BOP format."""
+    from vmao_data.posedata import PoseDataConfig, render_pose_data
+    from vmao_data.scene import SceneConfig
+
+    cfg = PoseDataConfig(scene=SceneConfig(asset=asset, assets_dir=assets, robot=robot, n_arms=arms, seed=seed),
+                         out=out, n_images=images, width=width, height=height)
+    with progress() as bar:
+        task = bar.add_task(f"render-pose-data {asset}", total=max(images, 0))
+
+        def on_frame(done: int, total: int) -> None:
+            bar.update(task, completed=done, total=total)
+
+        r = render_pose_data(cfg, on_frame=on_frame)
+    result = {"out": str(r.out), "frames": r.frames, "rendered": r.rendered, "resumed_from": r.resumed_from,
+              "seconds": round(r.seconds, 3), "obj_ids": r.obj_ids, "asset": asset, "robot": robot, "seed": seed}
+    emit(result, as_json, f"{r.rendered} frames rendered (from {r.resumed_from}), {r.frames} on disk in {r.out} "
+                          f"({r.seconds:.1f} s)")
+
+
 def main() -> None:
     app()
 

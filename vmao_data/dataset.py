@@ -1,0 +1,769 @@
+"""Versioned contact-episode datasets: Zarr v3 arrays in one Icechunk repository per dataset.
+
+Every write is one Icechunk commit whose metadata records provenance; a frozen version is an
+immutable tag; ``PATH@TAG`` (or ``PATH@SNAPSHOT_ID``) opens that version read-only.
+
+On-disk schema (``schema_version`` 1; the full table is in ``datasets/README.md``). Root group
+attributes: ``format`` ("vmao.contact-episodes"), ``schema_version``, ``config``
+(:class:`DatasetConfig`), ``causes`` (the cause vocabulary, code = index), ``fields`` and
+``created_with``. One array per :class:`EpisodeRecord` field (shapes there and in ``FIELDS``), with
+a leading ``episode`` dimension and rows in episode_id order, plus ``checksum [E,K+1,32] u1``: the
+sha256 of each of the K fields' value per episode, then a sha256 sealing those K digests.
+
+Chunking: along ``episode`` each array holds as many episodes per chunk as fit in
+``CHUNK_TARGET_BYTES`` (a power of two, 1 .. 1024): a scan of 8,192 points is one episode per
+chunk, small per-episode arrays pack up to 1024. Reading one episode touches one chunk per array.
+Manifests are split every ``MANIFEST_SPLIT`` chunks along ``episode`` so a commit rewrites only
+the last split, not the whole history.
+
+The content hash is sha256 over a canonical JSON header (format, schema version, config, causes,
+hashed fields) followed, field by field in schema order, by the sha256 of each episode's value
+bytes (little-endian, C order). It ignores chunking, compression and commit boundaries. The
+timing fields ``sim_seconds``, ``plan_seconds`` and ``wall_seconds`` are wall-clock measurements and
+are excluded from it (``sim_steps`` is a count and included); they are still checksummed.
+
+Concurrency: Icechunk's local storage is not safe for concurrent commits from several processes.
+All commits to one dataset go through one writer (the explorer's parent process); workers send it
+records. ``append`` refuses when the branch moved since this handle last saw it. Batches may
+arrive out of id order (they are merged in), but that rewrites the stored tail: buffer and commit
+in id order where possible.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import platform
+import re
+import shutil
+import tempfile
+from pathlib import Path
+
+import icechunk as ic
+import numpy as np
+import zarr
+
+from vmao_data.errors import VmaoError
+
+FORMAT = "vmao.contact-episodes"
+SCHEMA_VERSION = 1
+CAUSES = ("success", "ik_failed", "no_path", "grasp_missed", "slipped", "arms_collided", "goal_not_reached",
+          "timeout")
+CHUNK_TARGET_BYTES = 16 * 1024
+MAX_EPISODES_PER_CHUNK = 1024
+MANIFEST_SPLIT = 256
+BRANCH = "main"
+LIBRARIES = ("numpy", "zarr", "icechunk", "numcodecs", "pyarrow", "mujoco", "robosuite", "torch")
+STORAGE_OPTIONS = ("endpoint_url", "region", "allow_http", "force_path_style", "access_key_id",
+                   "secret_access_key", "session_token", "anonymous")
+_TAG_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+
+
+class DatasetError(VmaoError):
+    """A dataset path, version, tag or record that cannot be used."""
+
+
+class CorruptDatasetError(DatasetError):
+    """Stored bytes do not match the checksums recorded when they were written."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Field:
+    """One stored array: per-episode shape in symbols N, A, P, J (scan points, arms, parts, joints)."""
+
+    name: str
+    dtype: str
+    shape: tuple
+    dims: tuple[str, ...]
+    hashed: bool = True
+
+
+FIELDS: tuple[Field, ...] = (
+    Field("episode_id", "<i8", (), ()),
+    Field("seed", "<i8", (), ()),
+    Field("scan_xyz", "<f4", ("N", 3), ("point", "xyz")),
+    Field("scan_rgb", "|u1", ("N", 3), ("point", "rgb")),
+    Field("scan_part", "<i2", ("N",), ("point",)),
+    Field("contact_points", "<f4", ("A", 2, 3), ("arm", "finger", "xyz")),
+    Field("contact_index", "<i4", ("A", 2), ("arm", "finger")),
+    Field("contact_part", "<i2", ("A",), ("arm",)),
+    Field("success", "|b1", (), ()),
+    Field("cause", "|i1", (), ()),
+    Field("initial_part_poses", "<f8", ("P", 7), ("part", "pose")),
+    Field("goal_part_poses", "<f8", ("P", 7), ("part", "pose")),
+    Field("final_part_poses", "<f8", ("P", 7), ("part", "pose")),
+    Field("initial_joints", "<f8", ("J",), ("joint",)),
+    Field("goal_joints", "<f8", ("J",), ("joint",)),
+    Field("final_joints", "<f8", ("J",), ("joint",)),
+    Field("part_errors", "<f8", ("P", 2), ("part", "error")),
+    Field("sim_steps", "<i8", (), ()),
+    Field("sim_seconds", "<f8", (), (), hashed=False),
+    Field("plan_seconds", "<f8", (), (), hashed=False),
+    Field("wall_seconds", "<f8", (), (), hashed=False),
+)
+FIELD_NAMES = tuple(f.name for f in FIELDS)
+
+
+@dataclasses.dataclass(frozen=True)
+class DatasetConfig:
+    """What the episodes were made from; fixed per dataset (``--resume`` requires an equal config).
+
+    ``extra`` holds any further JSON-able exploration parameters (trial count, goal sampling, ...).
+    """
+
+    asset: str
+    robot: str
+    arms: int
+    parts: int
+    joints: int
+    scan_points: int
+    order: str = "sequential"
+    radius: float = 0.0
+    seed: int = 0
+    extra: dict = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self):
+        for name in ("arms", "parts", "scan_points"):
+            if int(getattr(self, name)) < 1:
+                raise DatasetError(f"dataset config: {name} must be >= 1, got {getattr(self, name)!r}")
+        if int(self.joints) < 0:
+            raise DatasetError(f"dataset config: joints must be >= 0, got {self.joints!r}")
+        try:
+            object.__setattr__(self, "extra", json.loads(json.dumps(self.extra, allow_nan=False)))
+        except (TypeError, ValueError) as e:
+            raise DatasetError(f"dataset config: extra is not plain JSON: {e}") from None
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "DatasetConfig":
+        unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
+        if unknown:
+            raise DatasetError(f"dataset config: unknown key {unknown[0]!r}")
+        return cls(**d)
+
+    def differences(self, other: "DatasetConfig") -> list[str]:
+        """``key: mine != theirs`` for every differing key (empty when equal)."""
+        a, b = self.to_dict(), other.to_dict()
+        return [f"{k}: {a[k]!r} != {b[k]!r}" for k in a if a[k] != b[k]]
+
+    def shape(self, field: Field) -> tuple[int, ...]:
+        sym = {"N": self.scan_points, "A": self.arms, "P": self.parts, "J": self.joints}
+        return tuple(sym[s] if isinstance(s, str) else s for s in field.shape)
+
+
+@dataclasses.dataclass(eq=False)
+class EpisodeRecord:
+    """One executed contact trial. Shapes: N scan points, A arms, P parts, J object joints."""
+
+    episode_id: int
+    seed: int
+    scan_xyz: np.ndarray            # [N,3] f4, world frame
+    scan_rgb: np.ndarray            # [N,3] u1
+    scan_part: np.ndarray           # [N] i2, -1 background
+    contact_points: np.ndarray      # [A,2,3] f4, finger 1 / finger 2 per arm, world frame
+    contact_index: np.ndarray       # [A,2] i4, into the scan
+    contact_part: np.ndarray        # [A] i2
+    success: bool
+    cause: str                      # one of CAUSES
+    initial_part_poses: np.ndarray  # [P,7] f8, xyz + quaternion wxyz
+    goal_part_poses: np.ndarray     # [P,7] f8
+    final_part_poses: np.ndarray    # [P,7] f8
+    initial_joints: np.ndarray      # [J] f8
+    goal_joints: np.ndarray         # [J] f8
+    final_joints: np.ndarray        # [J] f8
+    part_errors: np.ndarray         # [P,2] f8, position m, rotation rad
+    sim_steps: int = 0
+    sim_seconds: float = 0.0        # wall time, not hashed
+    plan_seconds: float = 0.0       # wall time, not hashed
+    wall_seconds: float = 0.0       # wall time, not hashed
+
+
+@dataclasses.dataclass(frozen=True)
+class Commit:
+    snapshot_id: str
+    parent_id: str | None
+    written_at: str
+    message: str
+    metadata: dict
+
+
+@dataclasses.dataclass
+class Problem:
+    """One unreadable or mismatching (array, episode)."""
+
+    array: str
+    episode_id: int | None
+    position: int
+    detail: str
+
+
+@dataclasses.dataclass
+class VerifyReport:
+    ok: bool
+    episodes: int
+    arrays: int
+    checked: int
+    problems: list[Problem]
+    content_hash: str | None
+
+    def summary(self) -> str:
+        if self.ok:
+            return f"ok: {self.episodes} episodes, {self.checked} checksums match"
+        p = self.problems[0]
+        more = f" (and {len(self.problems) - 1} more)" if len(self.problems) > 1 else ""
+        return f"corrupt chunk: array {p.array!r} episode {p.episode_id} (row {p.position}): {p.detail}{more}"
+
+
+@dataclasses.dataclass
+class DatasetDiff:
+    a: str
+    b: str
+    added: list[int]
+    removed: list[int]
+    changed: list[int]
+    config_changes: list[str]
+
+
+# ---------------------------------------------------------------- storage and opening
+
+
+def split_ref(spec: str | os.PathLike) -> tuple[str, str | None]:
+    """``PATH[@REF]`` -> (PATH, REF). A local folder whose own name holds '@' is taken whole."""
+    s = os.fspath(spec)
+    if "@" in s and not ("://" not in s and Path(s).exists()):
+        loc, ref = s.rsplit("@", 1)
+        if "/" not in ref:
+            if not ref:
+                raise DatasetError(f"empty version after '@' in {s!r}")
+            return loc, ref
+    return s, None
+
+
+def _storage(location: str, options: dict | None) -> ic.Storage:
+    """Local folder, or ``s3://bucket/prefix``: options override AWS_* environment variables."""
+    opts = dict(options or {})
+    unknown = sorted(set(opts) - set(STORAGE_OPTIONS))
+    if unknown:
+        raise DatasetError(f"unknown storage option {unknown[0]!r} (known: {', '.join(STORAGE_OPTIONS)})")
+    if location.startswith("s3://"):
+        bucket, _, prefix = location[5:].partition("/")
+        if not bucket:
+            raise DatasetError(f"no bucket in {location!r} (expected s3://bucket/prefix)")
+        env = os.environ.get
+        endpoint = opts.get("endpoint_url") or env("AWS_ENDPOINT_URL_S3") or env("AWS_ENDPOINT_URL")
+        keys = {k: opts.get(k) or env(f"AWS_{k.upper()}") for k in ("access_key_id", "secret_access_key",
+                                                                      "session_token")}
+        creds = dict(anonymous=True) if opts.get("anonymous") else \
+            (keys if keys["access_key_id"] else dict(from_env=True))
+        return ic.s3_storage(bucket=bucket, prefix=prefix.strip("/") or None,
+                             region=opts.get("region") or env("AWS_REGION") or env("AWS_DEFAULT_REGION"),
+                             endpoint_url=endpoint,
+                             allow_http=bool(opts.get("allow_http", bool(endpoint and endpoint.startswith("http:")))),
+                             force_path_style=bool(opts.get("force_path_style", endpoint is not None)), **creds)
+    if "://" in location:
+        raise DatasetError(f"unsupported dataset location {location!r} (a folder or s3://bucket/prefix)")
+    return ic.local_filesystem_storage(str(Path(location).resolve()))
+
+
+def _repo_config() -> ic.RepositoryConfig:
+    cfg = ic.RepositoryConfig.default()
+    cfg.manifest = ic.ManifestConfig(splitting=ic.ManifestSplittingConfig.from_dict(
+        {ic.ManifestSplitCondition.AnyArray(): {ic.ManifestSplitDimCondition.Axis(0): MANIFEST_SPLIT}}))
+    return cfg
+
+
+def _open_repo(location: str, options: dict | None) -> ic.Repository:
+    if "://" not in location:
+        p = Path(location)
+        if not p.exists():
+            raise DatasetError(f"no dataset at {location}")
+        if not p.is_dir():
+            raise DatasetError(f"{location} holds something else: a file, not a dataset folder")
+    storage = _storage(location, options)
+    try:
+        exists = ic.Repository.exists(storage)
+    except ic.IcechunkError as e:
+        raise DatasetError(f"cannot reach dataset {location}: {_first_line(e)}") from None
+    if not exists:
+        if "://" not in location and any(Path(location).iterdir()):
+            raise DatasetError(f"{location} holds something else: a non-empty folder that is not an "
+                               f"Icechunk repository")
+        raise DatasetError(f"no dataset at {location}")
+    return ic.Repository.open(storage)
+
+
+def _first_line(e: Exception) -> str:
+    lines = [ln.strip(" x|`-") for ln in str(e).splitlines() if ln.strip(" x|`-")]
+    return lines[0] if lines else type(e).__name__
+
+
+def _library_versions() -> dict[str, str | None]:
+    from importlib import metadata
+
+    out = {}
+    for name in LIBRARIES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def _host() -> dict:
+    return {"node": platform.node(), "platform": platform.platform(), "python": platform.python_version(),
+            "cpus": os.cpu_count()}
+
+
+def _episodes_per_chunk(cfg: DatasetConfig, f: Field) -> int:
+    nbytes = math.prod(cfg.shape(f)) * np.dtype(f.dtype).itemsize
+    if nbytes >= CHUNK_TARGET_BYTES:
+        return 1
+    if nbytes == 0:
+        return MAX_EPISODES_PER_CHUNK
+    return min(MAX_EPISODES_PER_CHUNK, 2 ** int(math.log2(CHUNK_TARGET_BYTES // nbytes)))
+
+
+def _init_dataset(repo: ic.Repository, cfg: DatasetConfig, location: str) -> None:
+    """The first vmao commit: root attributes (schema, config) and empty arrays."""
+    from vmao_data.manifest import code_version
+
+    session = repo.writable_session(BRANCH)
+    attrs = {"format": FORMAT, "schema_version": SCHEMA_VERSION, "config": cfg.to_dict(), "causes": list(CAUSES),
+             "fields": [{"name": f.name, "dtype": f.dtype, "shape": list(f.shape), "dims": list(f.dims),
+                         "hashed": f.hashed} for f in FIELDS],
+             "created_with": code_version()}
+    root = zarr.group(store=session.store, attributes=attrs)
+    for f in FIELDS:
+        shape = cfg.shape(f)
+        root.create_array(f.name, shape=(0, *shape), dtype=f.dtype, chunks=(_episodes_per_chunk(cfg, f),
+                          *(max(1, d) for d in shape)), dimension_names=("episode", *f.dims),
+                          fill_value=False if f.dtype == "|b1" else 0,
+                          attributes={"causes": list(CAUSES)} if f.name == "cause" else None)
+    k = len(FIELDS) + 1
+    root.create_array("checksum", shape=(0, k, 32), dtype="|u1",
+                      chunks=(max(1, 2 ** int(math.log2(max(1, CHUNK_TARGET_BYTES // (k * 32))))), k, 32),
+                      dimension_names=("episode", "field", "sha256"), fill_value=0,
+                      attributes={"algorithm": "sha256", "fields": [*FIELD_NAMES, "(row seal)"]})
+    session.commit(f"create dataset {Path(location).name or location}",
+                   metadata={"action": "create", "schema_version": SCHEMA_VERSION, "config": cfg.to_dict(),
+                             "code": code_version(), "libraries": _library_versions(), "host": _host()})
+
+
+def create_dataset(location: str | os.PathLike, config: DatasetConfig, storage_options: dict | None = None,
+                   exist_ok: bool = False) -> "Dataset":
+    """A new empty dataset at a folder or ``s3://bucket/prefix``.
+
+    ``exist_ok`` opens an existing dataset instead when its config is equal (the explorer's resume)
+    and refuses one made with a different config. A local dataset is built in a sibling temporary
+    folder and moved into place, so a crash leaves nothing half-made.
+    """
+    location = os.fspath(location)
+    local = "://" not in location
+    storage = _storage(location, storage_options)
+    target = Path(location)
+    if (local and target.exists() and (not target.is_dir() or any(target.iterdir()))) or \
+            (not local and ic.Repository.exists(storage)):
+        ds = open_dataset(location, storage_options)
+        if not exist_ok:
+            raise DatasetError(f"dataset {location} already exists")
+        diff = ds.config.differences(config)
+        if diff:
+            raise DatasetError(f"dataset {location} was made with a different config: {'; '.join(diff)}")
+        return ds
+    if not local:
+        _init_dataset(ic.Repository.create(storage, _repo_config()), config, location)
+        return open_dataset(location, storage_options)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".creating", dir=target.parent))
+    try:
+        _init_dataset(ic.Repository.create(ic.local_filesystem_storage(str(tmp)), _repo_config()), config,
+                      location)
+        if target.exists():
+            target.rmdir()
+        os.rename(tmp, target)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return open_dataset(location)
+
+
+def open_dataset(spec: str | os.PathLike, storage_options: dict | None = None) -> "Dataset":
+    """``PATH``, ``PATH@TAG`` or ``PATH@SNAPSHOT_ID`` (a folder or ``s3://bucket/prefix``)."""
+    location, ref = split_ref(spec)
+    ds = Dataset(_open_repo(location, storage_options), location, storage_options)
+    return ds.at(ref) if ref else ds
+
+
+def import_bundle(file: str | os.PathLike, location: str | os.PathLike,
+                  storage_options: dict | None = None) -> "Dataset":
+    """Verify a bundle made by :meth:`Dataset.export`, then make it a dataset at ``location``."""
+    from vmao_data.dataset_bundle import import_bundle as _import
+
+    return _import(Path(file), os.fspath(location), storage_options)
+
+
+# ---------------------------------------------------------------- episodes <-> arrays
+
+
+def _digests(values: np.ndarray) -> np.ndarray:
+    """sha256 of each row's little-endian C-order bytes -> [n,32] u1."""
+    out = np.empty((len(values), 32), np.uint8)
+    for j, row in enumerate(values):
+        out[j] = np.frombuffer(hashlib.sha256(np.ascontiguousarray(row).tobytes()).digest(), np.uint8)
+    return out
+
+
+def _checksum_rows(block: dict[str, np.ndarray]) -> np.ndarray:
+    """[n, K+1, 32]: per-field digests of each episode, then a seal over them."""
+    rows = np.stack([_digests(block[name]) for name in FIELD_NAMES], axis=1)
+    return np.concatenate([rows, _digests(rows.reshape(len(rows), -1))[:, None]], axis=1)
+
+
+def records_to_block(records: list[EpisodeRecord], cfg: DatasetConfig) -> dict[str, np.ndarray]:
+    """Stack records into one array per field ([n, ...] each), checking shapes, dtypes and causes."""
+    block = {}
+    for f in FIELDS:
+        shape, want = cfg.shape(f), np.dtype(f.dtype)
+        rows = []
+        for r in records:
+            v = getattr(r, f.name)
+            if f.name == "cause":
+                if v not in CAUSES:
+                    raise DatasetError(f"episode {r.episode_id}: unknown cause {v!r} (known: {', '.join(CAUSES)})")
+                if bool(r.success) != (v == "success"):
+                    raise DatasetError(f"episode {r.episode_id}: success={r.success} contradicts cause {v!r}")
+                v = CAUSES.index(v)
+            a = np.asarray(v)
+            if a.shape != shape:
+                raise DatasetError(f"episode {r.episode_id}: {f.name} has shape {a.shape}, expected {shape}")
+            if not np.can_cast(a.dtype, want, "same_kind"):
+                raise DatasetError(f"episode {r.episode_id}: {f.name} has dtype {a.dtype}, expected {want}")
+            rows.append(a.astype(want))
+        block[f.name] = np.stack(rows) if rows else np.zeros((0, *shape), want)
+    return block
+
+
+def _record(block: dict[str, np.ndarray], j: int) -> EpisodeRecord:
+    kw = {name: block[name][j] for name in FIELD_NAMES}
+    for name in ("episode_id", "seed", "sim_steps"):
+        kw[name] = int(kw[name])
+    for name in ("sim_seconds", "plan_seconds", "wall_seconds"):
+        kw[name] = float(kw[name])
+    kw["success"], kw["cause"] = bool(kw["success"]), CAUSES[int(kw["cause"])]
+    return EpisodeRecord(**kw)
+
+
+def _ranges(ids) -> list[list[int]]:
+    """Sorted ids -> [[first, last], ...] runs of consecutive values."""
+    out: list[list[int]] = []
+    for i in map(int, ids):
+        if out and i == out[-1][1] + 1:
+            out[-1][1] = i
+        else:
+            out.append([i, i])
+    return out
+
+
+# ---------------------------------------------------------------- the dataset
+
+
+class Dataset:
+    """One version of a dataset: the head of ``main`` (appendable) or a tag / snapshot (read-only)."""
+
+    def __init__(self, repo: ic.Repository, location: str, storage_options: dict | None = None,
+                 ref: str | None = None, tag: str | None = None, snapshot_id: str | None = None):
+        self._repo, self.location, self._options = repo, location, storage_options
+        self.ref, self.tag_name = ref or BRANCH, tag
+        self._frozen = snapshot_id is not None
+        self._code: dict | None = None
+        self._load(snapshot_id or repo.lookup_branch(BRANCH))
+
+    def _load(self, snapshot_id: str) -> None:
+        self.snapshot_id = snapshot_id
+        try:
+            self._group = zarr.open_group(self._repo.readonly_session(snapshot_id=snapshot_id).store, mode="r",
+                                          use_consolidated=False)
+            attrs = dict(self._group.attrs)
+        except (zarr.errors.GroupNotFoundError, KeyError, FileNotFoundError):
+            attrs = {}
+        if attrs.get("format") != FORMAT:
+            raise DatasetError(f"{self.location} is an Icechunk repository but not a vmao dataset "
+                               f"(no {FORMAT!r} format in the root group at {self.ref})")
+        if attrs.get("schema_version") != SCHEMA_VERSION:
+            raise DatasetError(f"{self.location} has schema_version {attrs.get('schema_version')}; "
+                               f"this vmao reads schema_version {SCHEMA_VERSION}")
+        self.config = DatasetConfig.from_dict(attrs["config"])
+        self._arrays = {name: self._group[name] for name in (*FIELD_NAMES, "checksum")}
+        self._ids = self._read_ids()
+
+    def _read_ids(self) -> np.ndarray:
+        """The episode_id array; rows of a chunk that does not decode read as -1 (``verify`` names them)."""
+        arr = self._arrays["episode_id"]
+        try:
+            return np.asarray(arr[:], np.int64)
+        except Exception:
+            ids, c = np.full(arr.shape[0], -1, np.int64), arr.chunks[0]
+            for s in range(0, len(ids), c):
+                try:
+                    ids[s:s + c] = arr[s:s + c]
+                except Exception:
+                    pass
+            return ids
+
+    @property
+    def schema_version(self) -> int:
+        return SCHEMA_VERSION
+
+    @property
+    def writable(self) -> bool:
+        return not self._frozen
+
+    def __len__(self) -> int:
+        return len(self._ids)
+
+    def __repr__(self) -> str:
+        return f"Dataset({self.location}@{self.ref}, {len(self)} episodes, snapshot {self.snapshot_id})"
+
+    def at(self, ref: str) -> "Dataset":
+        """Another version of this dataset: a tag, a snapshot id, or ``main``."""
+        if ref == BRANCH:
+            return Dataset(self._repo, self.location, self._options)
+        tags = self._repo.list_tags()
+        if ref in tags:
+            return Dataset(self._repo, self.location, self._options, ref, ref, self._repo.lookup_tag(ref))
+        try:
+            self._repo.lookup_snapshot(ref)
+        except (ic.IcechunkError, ValueError):
+            known = ", ".join(sorted(tags)) or "none"
+            raise DatasetError(f"unknown tag {ref!r} in dataset {self.location} (tags: {known})") from None
+        return Dataset(self._repo, self.location, self._options, ref, None, ref)
+
+    # -- reading
+
+    def episode_ids(self) -> np.ndarray:
+        """Stored episode ids, ascending ([E] i8): the explorer skips these on resume."""
+        return self._ids.copy()
+
+    def read(self, episode_id: int) -> EpisodeRecord:
+        """One episode by its id."""
+        pos = int(np.searchsorted(self._ids, episode_id))
+        if pos >= len(self._ids) or self._ids[pos] != episode_id:
+            raise DatasetError(f"episode {episode_id} is not in dataset {self.location}@{self.ref}")
+        return _record({name: self._arrays[name][pos:pos + 1] for name in FIELD_NAMES}, 0)
+
+    def read_block(self, start: int, stop: int, fields: tuple[str, ...] = FIELD_NAMES) -> dict[str, np.ndarray]:
+        """Rows ``start:stop`` (positions, episode_id order) of the named arrays."""
+        return {name: self._arrays[name][start:stop] for name in fields}
+
+    def summary(self, with_hash: bool = True) -> dict:
+        """Counts, config, schema, version and (optionally, a full read) the content hash."""
+        cause = self._arrays["cause"][:] if len(self) else np.zeros(0, np.int8)
+        tags = sorted(t for t, s in self.tags().items() if s == self.snapshot_id)
+        return {"location": self.location, "ref": self.ref, "snapshot_id": self.snapshot_id, "tags": tags,
+                "schema_version": SCHEMA_VERSION, "format": FORMAT, "config": self.config.to_dict(),
+                "episodes": len(self), "successes": int((cause == 0).sum()),
+                "causes": {c: int((cause == k).sum()) for k, c in enumerate(CAUSES)},
+                "episode_ids": _ranges(self._ids),
+                **({"content_hash": self.content_hash()} if with_hash else {})}
+
+    # -- history and tags
+
+    def log(self) -> list[Commit]:
+        """Commits from this version back to the repository's first, newest first."""
+        return [Commit(s.id, s.parent_id, s.written_at.isoformat(), s.message, dict(s.metadata or {}))
+                for s in self._repo.ancestry(snapshot_id=self.snapshot_id)]
+
+    def tags(self) -> dict[str, str]:
+        """Tag name -> snapshot id, sorted by name."""
+        return {t: self._repo.lookup_tag(t) for t in sorted(self._repo.list_tags())}
+
+    def tag(self, name: str) -> str:
+        """Freeze this version under ``name`` (immutable: an existing name is refused)."""
+        if not _TAG_NAME.match(name or "") or name == BRANCH:
+            raise DatasetError(f"bad tag name {name!r} (letters, digits, '.', '_', '-'; not {BRANCH!r})")
+        if name in self._repo.list_tags():
+            raise DatasetError(f"tag {name!r} already exists in dataset {self.location} "
+                               f"(snapshot {self._repo.lookup_tag(name)}); tags are immutable")
+        try:
+            self._repo.create_tag(name, self.snapshot_id)
+        except ic.IcechunkError as e:
+            raise DatasetError(f"cannot tag {self.location} as {name!r}: {_first_line(e)}") from None
+        return self.snapshot_id
+
+    def diff(self, a: str, b: str) -> DatasetDiff:
+        """Episodes added / removed / changed from version ``a`` to ``b`` (tags, snapshot ids, main)."""
+        return diff_datasets(self.at(a), self.at(b))
+
+    # -- writing
+
+    def append(self, records: list[EpisodeRecord], provenance: dict | None = None) -> str:
+        """Add episodes in ONE commit whose metadata records provenance; returns the snapshot id.
+
+        ``provenance`` is caller context (asset manifest hashes, pipeline file, worker count, ...);
+        code version, config, seeds, library versions and host are added here. Episodes are kept in
+        episode_id order whatever the arrival order; an id already stored is refused.
+        """
+        if not self.writable:
+            raise DatasetError(f"{self.location}@{self.ref} is a frozen version; open {self.location} to append")
+        if not records:
+            raise DatasetError("append needs at least one episode")
+        block = records_to_block(records, self.config)
+        order = np.argsort(block["episode_id"], kind="stable")
+        block = {k: v[order] for k, v in block.items()}
+        ids = block["episode_id"]
+        dup = np.concatenate([ids[1:][ids[1:] == ids[:-1]], np.intersect1d(ids, self._ids)])
+        if len(dup):
+            raise DatasetError(f"episode {int(dup[0])} is already in dataset {self.location} (or twice in the batch)")
+        block["checksum"] = _checksum_rows(block)
+        meta = self._metadata("append", ids, block["seed"], provenance)
+        session = self._writable_session()
+        group = zarr.open_group(session.store, mode="r+", use_consolidated=False)
+        pos = int(np.searchsorted(self._ids, ids[0]))
+        if pos < len(self._ids):  # out-of-order arrival: merge with the stored tail, keep id order
+            tail = {k: group[k][pos:] for k in block}
+            order = np.argsort(np.concatenate([tail["episode_id"], ids]), kind="stable")
+            block = {k: np.concatenate([tail[k], block[k]])[order] for k in block}
+        self._write(group, pos, block)
+        n = len(ids)
+        sid = self._commit(session, f"append {n} episode{'s' * (n != 1)} ({int(ids[0])}..{int(ids[-1])})", meta)
+        self._load(sid)
+        return sid
+
+    def _writable_session(self) -> ic.Session:
+        session = self._repo.writable_session(BRANCH)
+        if session.snapshot_id != self.snapshot_id:
+            raise DatasetError(f"dataset {self.location} changed since it was opened (another writer?); all "
+                               f"commits must go through one writer: reopen it")
+        return session
+
+    @staticmethod
+    def _write(group: zarr.Group, pos: int, block: dict[str, np.ndarray]) -> None:
+        stop = pos + len(block["episode_id"])
+        for name, values in block.items():
+            arr = group[name]
+            arr.resize((stop, *arr.shape[1:]))
+            arr[pos:stop] = values
+
+    def _commit(self, session: ic.Session, message: str, metadata: dict) -> str:
+        try:
+            return session.commit(message, metadata=metadata)
+        except ic.ConflictError as e:
+            raise DatasetError(f"dataset {self.location} changed during the commit (another writer?): "
+                               f"{_first_line(e)}") from None
+
+    def _metadata(self, action: str, ids: np.ndarray, seeds: np.ndarray, provenance: dict | None) -> dict:
+        from vmao_data.manifest import code_version
+
+        try:
+            prov = json.loads(json.dumps(provenance or {}, allow_nan=False))
+        except (TypeError, ValueError) as e:
+            raise DatasetError(f"provenance is not plain JSON: {e}") from None
+        if self._code is None:
+            self._code = code_version()
+        return {"action": action, "schema_version": SCHEMA_VERSION, "episodes": int(len(ids)),
+                "episode_ids": _ranges(ids), "seeds": sorted({int(s) for s in seeds}),
+                "config": self.config.to_dict(), "code": self._code, "libraries": _library_versions(),
+                "host": _host(), "provenance": prov}
+
+    # -- integrity
+
+    def _scan(self) -> tuple[str, list[Problem], int]:
+        """Recompute every (field, episode) sha256 from the stored values; compare with the recorded
+        ones; fold the hashed fields into the content hash."""
+        header = {"format": FORMAT, "schema_version": SCHEMA_VERSION, "config": self.config.to_dict(),
+                  "causes": list(CAUSES), "fields": [[f.name, f.dtype, list(self.config.shape(f))]
+                                                      for f in FIELDS if f.hashed]}
+        h = hashlib.sha256(json.dumps(header, sort_keys=True, separators=(",", ":")).encode())
+        n, problems, checked = len(self), [], 0
+        recorded = self._read_safe("checksum", 0, n, problems)
+        sealed = (_digests(recorded[:, :-1].reshape(n, len(FIELDS) * 32)) == recorded[:, -1]).all(axis=1)
+        unreadable = {p.position for p in problems}
+        problems += [Problem("checksum", self._id_at(p), int(p), "recorded checksums do not match their seal")
+                     for p in np.nonzero(~sealed)[0] if p not in unreadable]
+        for k, f in enumerate(FIELDS):
+            step = max(self._arrays[f.name].chunks[0], 64)
+            for start in range(0, n, step):
+                stop = min(n, start + step)
+                unreadable = len(problems)
+                got = _digests(self._read_safe(f.name, start, stop, problems))
+                known = {p.position for p in problems[unreadable:]}
+                differs = (got != recorded[start:stop, k]).any(axis=1) & sealed[start:stop]
+                for j in np.nonzero(differs)[0]:
+                    if start + j not in known:
+                        problems.append(Problem(f.name, self._id_at(start + j), int(start + j),
+                                                "sha256 differs from the one recorded at write time"))
+                checked += stop - start
+                if f.hashed:
+                    h.update(got.tobytes())
+        return h.hexdigest(), problems, checked
+
+    def _id_at(self, pos: int) -> int | None:
+        return int(self._ids[pos]) if pos < len(self._ids) else None
+
+    def _read_safe(self, name: str, start: int, stop: int, problems: list[Problem]) -> np.ndarray:
+        """Rows ``start:stop`` of one array; a chunk that does not decode reads as zeros and is reported."""
+        arr = self._arrays[name]
+        try:
+            return arr[start:stop]
+        except Exception:  # localise the bad chunk(s)
+            out, c = np.zeros((stop - start, *arr.shape[1:]), arr.dtype), arr.chunks[0]
+            for s in range(start - start % c, stop, c):
+                lo, hi = max(s, start), min(s + c, stop)
+                try:
+                    out[lo - start:hi - start] = arr[lo:hi]
+                except Exception as e:
+                    problems += [Problem(name, self._id_at(p), p, f"unreadable chunk: {_first_line(e)}")
+                                 for p in range(lo, hi)]
+            return out
+
+    def verify(self) -> VerifyReport:
+        """Re-read every stored value and compare its sha256 with the checksum written in the same
+        commit; a flipped byte in any chunk file is reported with its array and episode."""
+        digest, problems, checked = self._scan()
+        return VerifyReport(not problems, len(self), len(FIELDS), checked, problems, None if problems else digest)
+
+    def content_hash(self) -> str:
+        """sha256 of schema, config and the deterministic arrays (see the module docstring); raises
+        :class:`CorruptDatasetError` when stored bytes do not match their recorded checksums."""
+        report = self.verify()
+        if not report.ok:
+            raise CorruptDatasetError(f"dataset {self.location}@{self.ref}: {report.summary()}")
+        return report.content_hash
+
+    # -- tables and bundles
+
+    def episode_table(self):
+        """One row per episode with scalar columns (a ``pyarrow.Table``)."""
+        from vmao_data.dataset_bundle import episode_table
+
+        return episode_table(self)
+
+    def index(self, out_parquet: str | os.PathLike):
+        """Write :meth:`episode_table` to a Parquet file (atomically); returns the table."""
+        from vmao_data.dataset_bundle import write_index
+
+        return write_index(self, Path(out_parquet))
+
+    def export(self, tag: str, file: str | os.PathLike) -> dict:
+        """One shareable file holding version ``tag`` with a checksum manifest inside."""
+        from vmao_data.dataset_bundle import export_bundle
+
+        return export_bundle(self, tag, Path(file))
+
+
+def diff_datasets(a: Dataset, b: Dataset) -> DatasetDiff:
+    """Episodes in ``b`` not in ``a`` (added), in ``a`` not in ``b`` (removed), and in both with a
+    different recorded checksum of a hashed field (changed). Works across datasets too."""
+    ia, ib = a.episode_ids(), b.episode_ids()
+    common = np.intersect1d(ia, ib)
+    hashed = [k for k, f in enumerate(FIELDS) if f.hashed]
+    ca = a._arrays["checksum"][:][np.searchsorted(ia, common)][:, hashed] if len(common) else np.zeros((0,))
+    cb = b._arrays["checksum"][:][np.searchsorted(ib, common)][:, hashed] if len(common) else np.zeros((0,))
+    changed = common[(ca != cb).reshape(len(common), -1).any(axis=1)] if len(common) else common
+    return DatasetDiff(f"{a.location}@{a.ref}", f"{b.location}@{b.ref}", np.setdiff1d(ib, ia).tolist(),
+                       np.setdiff1d(ia, ib).tolist(), changed.tolist(), a.config.differences(b.config))
