@@ -23,7 +23,7 @@ import trimesh
 # category -> (rule, fraction of the part's reach from its axis below which points are excluded,
 #              closing axis rule)
 CATEGORY_RULES: dict[str, tuple[str, float, str]] = {
-    "Pliers": ("handle", 0.45, "horizontal_across"),
+    "Pliers": ("handle", 0.55, "horizontal_across"),
     "Laptop": ("far_from_axis", 0.6, "thinnest"),
     "Sticks": ("far_from_axis", 0.3, "horizontal_across"),
 }

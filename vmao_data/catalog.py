@@ -25,7 +25,7 @@ import trimesh
 from vmao_data.errors import AssetError
 
 BASE_RPY = (math.pi / 2, 0.0, -math.pi / 2)  # as in real PartNet-Mobility URDFs
-MIN_SPREAD_DEG = 30.0  # pliers: smallest angle between the two halves
+MIN_SPREAD_DEG = 35.0  # pliers: smallest angle between the two halves
 
 
 @dataclasses.dataclass(frozen=True)

@@ -142,3 +142,12 @@ class OperationalSpaceController:
         tau += (np.eye(len(arm.dof)) - J.T @ Jbar.T) @ tau_null
         tau += d.qfrc_bias[arm.dof]
         return np.clip(tau, self.lo, self.hi)
+
+    def joint_torques(self, d: mujoco.MjData, q_target: np.ndarray, kp: float = 100.0) -> np.ndarray:
+        """Computed-torque joint tracking ``M (kp e - kd qd) + bias``, critically damped."""
+        arm = self.arm
+        mujoco.mj_fullM(self.m, self._M, d.qM)
+        M = self._M[np.ix_(arm.dof, arm.dof)]
+        qd = d.qvel[arm.dof]
+        tau = M @ (kp * (q_target - d.qpos[arm.qpos]) - 2 * np.sqrt(kp) * qd) + d.qfrc_bias[arm.dof]
+        return np.clip(tau, self.lo, self.hi)

@@ -15,6 +15,7 @@ path. Parts not yet grasped are left uncontrolled.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import time
 
@@ -22,8 +23,7 @@ import mujoco
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from vmao_data.control import (Arm, OperationalSpaceController, OSCGains, collisions, pose_error, site_pose,
-                               solve_ik)
+from vmao_data.control import Arm, OperationalSpaceController, OSCGains, pose_error, site_pose, solve_ik
 from vmao_data.grasp import ContactTuple, grasp_candidates, pregrasp
 from vmao_data.ocao import JointAxis, interpolate_pose, part_transforms
 from vmao_data.planning import rrt_connect, shortcut
@@ -46,8 +46,11 @@ class EpisodeConfig:
     control_every: int = 4  # physics steps per OSC update (2 ms steps -> 125 Hz control)
     settle_seconds: float = 0.3
     pregrasp_distance: float = 0.08
-    table_clearance: float = 0.004  # lowest grip-site height above the table top
+    table_clearance: float = 0.002  # fingertips stay this far above the table top
     ik_restarts: int = 6
+    ik_solutions: int = 4  # IK solutions tried per grasp pose before giving the pose up
+    arm_clearance: float = 0.02  # m kept between different arms in planned configurations
+    standby_turn: float = 0.6  # rad an idle arm's base joint turns away from the others
     planner_iters: int = 1500
     arm_speed: float = 1.0  # rad/s along planned joint paths
     approach_seconds: float = 1.0
@@ -58,6 +61,7 @@ class EpisodeConfig:
     hold_seconds: float = 0.6
     max_sim_seconds: float = 40.0
     slip_tolerance: float = 0.02  # m of drift between a gripper and its part
+    record_every: int = 0  # control periods between trajectory samples (0: no trajectory)
 
 
 @dataclasses.dataclass
@@ -74,6 +78,8 @@ class Outcome:
     plan_seconds: float
     wall_seconds: float
     tolerances: dict
+    trajectory: list[tuple[float, np.ndarray, np.ndarray]] = dataclasses.field(default_factory=list)
+    """(time s, part poses [P, 4, 4], grip-site poses [A, 4, 4]) every ``record_every`` control periods."""
 
 
 class EpisodeFailure(Exception):
@@ -132,19 +138,30 @@ class _Episode:
         self.scene, self.cfg, self.m = scene, cfg, scene.model
         self.d = scene.reset()
         self.scratch = mujoco.MjData(self.m)
+        # A copy of the model for planning, with a margin on every arm geom so that near misses
+        # between arms are reported as contacts (see _hit).
+        self.plan_model = copy.copy(self.m)
         self.arms = control_arms(scene)
         self.osc = [OperationalSpaceController(self.m, a, OSCGains()) for a in self.arms]
         self.rng = np.random.default_rng([cfg.seed, 0x5EED])
         self.steps = 0
+        self.periods = 0
+        self.trajectory: list = []
         self.plan_seconds = 0.0
         self.held: dict[int, int] = {}  # arm -> part it holds
         self.targets = [site_pose(self.d, a.site) for a in self.arms]
         self.posture = [a.home.copy() for a in self.arms]
+        # Transit along a planned joint path tracks the joints (the path is what was checked for
+        # collisions); approach, grasp and object motion use OSC. None: OSC.
+        self.joint_target: list[np.ndarray | None] = [None] * len(self.arms)
         self.grip = [a.gripper_open.copy() for a in self.arms]
         self.part_geoms = [np.flatnonzero(scene.geom_part == p) for p in range(len(scene.part_names))]
         self.arm_of_geom = np.full(self.m.ngeom, -1)
         for k, a in enumerate(self.arms):
             self.arm_of_geom[a.geoms] = k
+        arm_geoms = np.concatenate([a.geoms for a in self.arms])
+        self.plan_model.geom_margin[arm_geoms] = max(cfg.arm_clearance, 0.0)
+        self.plan_data = mujoco.MjData(self.plan_model)
         # The finger pads (robosuite names them *pad*) are what should meet the contact points.
         pads = [[g for g in np.concatenate(a.finger_geoms) if "pad" in self.m.geom(g).name]
                 or list(np.concatenate(a.finger_geoms)) for a in self.arms]
@@ -186,7 +203,7 @@ class _Episode:
             j = m.actuator_trnid[act, 0]
             data.qpos[m.jnt_qposadr[j]] = np.clip(c, *m.jnt_range[j])
 
-    def open_for(self, k: int, width: float, margin: float = 0.03) -> np.ndarray:
+    def open_for(self, k: int, width: float, margin: float = 0.02) -> np.ndarray:
         """Gripper ctrl that opens arm k's fingers to ``width + margin`` (not wider than fully open)."""
         closed, opened = self.opening[k]
         u = float(np.clip((width + margin - closed) / max(opened - closed, 1e-6), 0.0, 1.0))
@@ -199,10 +216,17 @@ class _Episode:
         cfg = self.cfg
         for _ in range(n_control):
             for k, a in enumerate(self.arms):
-                self.d.ctrl[a.actuators] = self.osc[k].torques(self.d, self.targets[k], self.posture[k])
+                if self.joint_target[k] is not None:
+                    self.d.ctrl[a.actuators] = self.osc[k].joint_torques(self.d, self.joint_target[k])
+                else:
+                    self.d.ctrl[a.actuators] = self.osc[k].torques(self.d, self.targets[k], self.posture[k])
                 self.d.ctrl[a.gripper_actuators] = self.grip[k]
             mujoco.mj_step(self.m, self.d, nstep=cfg.control_every)
             self.steps += cfg.control_every
+            self.periods += 1
+            if cfg.record_every and self.periods % cfg.record_every == 0:
+                self.trajectory.append((float(self.d.time), self.scene.part_poses(self.d),
+                                        np.stack([site_pose(self.d, a.site) for a in self.arms])))
             if self.d.time > cfg.max_sim_seconds:
                 raise EpisodeFailure("timeout", f"simulated time exceeded {cfg.max_sim_seconds} s")
             if not np.isfinite(self.d.qpos).all():
@@ -240,22 +264,81 @@ class _Episode:
                                      f"{self.scene.part_names[part]}")
 
     # --- grasping -----------------------------------------------------------------------------
-    def _free_fn(self, k: int, ignore_part: int | None = None):
+    def standby(self) -> None:
+        """Turn every arm's base joint ``standby_turn`` rad to the side away from the other arms, so an
+        idle arm is out of the way of the others (joint tracking, then hold there with OSC)."""
+        if self.cfg.standby_turn <= 0:
+            return
+        bases = np.array([a.base_pos for a in self.scene.arms])
+        goals = []
+        for k, a in enumerate(self.arms):
+            others = np.delete(bases, k, axis=0).mean(axis=0)
+            best = None
+            for sign in (1.0, -1.0):
+                q = a.home.copy()
+                q[0] = np.clip(q[0] + sign * self.cfg.standby_turn, *a.joint_range[0])
+                p = self._fk(k, q)[:3, 3]
+                if best is None or np.linalg.norm(p[:2] - others[:2]) > best[0]:
+                    best = (np.linalg.norm(p[:2] - others[:2]), q)
+            goals.append(best[1])
+        start = [self.d.qpos[a.qpos].copy() for a in self.arms]
+        n = max(1, int(0.8 / (self.m.opt.timestep * self.cfg.control_every)))
+        for i in range(1, n + 1):
+            for k in range(len(self.arms)):
+                self.joint_target[k] = start[k] + (goals[k] - start[k]) * (i / n)
+            self.step(1)
+        self.run_for(0.3)
+        for k, a in enumerate(self.arms):
+            self.joint_target[k] = None
+            self.posture[k] = goals[k]
+            self.targets[k] = site_pose(self.d, a.site)
+
+    def _hit(self, k: int, q: np.ndarray, ignore_part: int | None) -> tuple[int, int] | None:
+        """The first collision of arm k at joint values q (fingers as opened for its grasp), or None.
+
+        Checked on the planning model, whose arm geoms carry a margin: another arm counts as hit
+        within ``arm_clearance`` (paths are tracked with some error), everything else only when
+        penetrated by more than 1 mm. Finger contacts with ``ignore_part`` are allowed (the grasp).
+        """
         a = self.arms[k]
-        ignore = set()
-        if ignore_part is not None:
-            ignore = {(int(f), int(g)) for f in np.concatenate(a.finger_geoms) for g in self.part_geoms[ignore_part]}
+        sd = self.plan_data
+        sd.qpos[:] = self.d.qpos
+        sd.qpos[a.qpos] = q
+        self._set_fingers(sd, k, self.grip[k])
+        mujoco.mj_fwdPosition(self.plan_model, sd)
+        fingers = set(np.concatenate(a.finger_geoms).tolist())
+        allowed = set(self.part_geoms[ignore_part].tolist()) if ignore_part is not None else set()
+        for c in sd.contact[:sd.ncon]:
+            g1, g2 = int(c.geom1), int(c.geom2)
+            o1, o2 = self.arm_of_geom[g1], self.arm_of_geom[g2]
+            if k not in (o1, o2):
+                continue
+            other = g2 if o1 == k else g1
+            mine = g1 if o1 == k else g2
+            if mine in fingers and other in allowed:
+                continue
+            limit = self.cfg.arm_clearance if self.arm_of_geom[other] >= 0 and self.arm_of_geom[other] != k else -1e-3
+            if c.dist < limit:
+                return g1, g2
+        return None
 
-        def free(q: np.ndarray) -> bool:
-            self.scratch.qpos[:] = self.d.qpos
-            self.scratch.qpos[a.qpos] = q
-            self._set_fingers(self.scratch, k, self.grip[k])  # the fingers as opened for this grasp
-            return not collisions(self.m, self.scratch, a.geoms, ignore, margin=1e-3)
+    def _blocked_by(self, k: int, q: np.ndarray, ignore_part: int | None) -> str:
+        """'' when arm k at q is free, else what it hits ('grasp gripper0_x / table_collision')."""
+        hit = self._hit(k, q, ignore_part)
+        if hit is None:
+            return ""
+        return f"{'grasp' if ignore_part is not None else 'pre-grasp'} {self.m.geom(hit[0]).name} / {self.m.geom(hit[1]).name}"
 
-        return free
+    def _free_fn(self, k: int):
+        return lambda q: self._hit(k, q, None) is None
 
-    def plan_grasp(self, k: int, contact: ContactTuple) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
-        """(joint path to the pre-grasp pose, pre-grasp site pose, grasp site pose) for arm k."""
+    def plan_grasp(self, k: int, contact: ContactTuple, others: list[np.ndarray] = ()
+                   ) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+        """(joint path to the pre-grasp pose, pre-grasp site pose, grasp site pose) for arm k.
+
+        ``others``: where the other arms grasp (world points); candidates whose hand leans away
+        from them are tried first, so that one arm's grasp leaves room for the next.
+        """
         t0 = time.perf_counter()
         try:
             a = self.arms[k]
@@ -263,49 +346,72 @@ class _Episode:
             cands = grasp_candidates(f1, f2, self.pad_offset[k],
                                      self.scene.table_top_z + self.cfg.table_clearance + self.tip_reach[k])
             self.grip[k] = self.open_for(k, float(np.linalg.norm(f2 - f1)))
+            if len(others):
+                hand = [T[:3, 3] - T[:3, 2] * 0.1 for T in cands]  # a point on the hand, behind the site
+                clearance = [min(np.linalg.norm(h - o) for o in others) for h in hand]
+                cands = [cands[i] for i in np.argsort(clearance, kind="stable")[::-1]]
             q_now = self.d.qpos[a.qpos].copy()
-            free_pre, free_grasp = self._free_fn(k), self._free_fn(k, ignore_part=contact.part)
+            free_pre = self._free_fn(k)
             reachable = 0
+            blocked: dict[str, int] = {}  # why reachable candidates were refused, for the detail
             for T in cands:
                 P = pregrasp(T, self.cfg.pregrasp_distance)
-                self.scratch.qpos[:] = self.d.qpos
-                q_grasp = solve_ik(self.m, self.scratch, a, T, q_now, self.rng, restarts=self.cfg.ik_restarts)
-                if q_grasp is None:
-                    continue
-                q_pre = solve_ik(self.m, self.scratch, a, P, q_grasp, self.rng, restarts=2)
-                if q_pre is None:
+                # Several IK solutions per pose (from the current configuration, then seeded random
+                # starts): another elbow posture often clears the other arms.
+                found = None
+                for attempt in range(self.cfg.ik_solutions):
+                    self.scratch.qpos[:] = self.d.qpos
+                    start = q_now if attempt == 0 else self.rng.uniform(a.joint_range[:, 0], a.joint_range[:, 1])
+                    q_grasp = solve_ik(self.m, self.scratch, a, T, start, self.rng,
+                                       restarts=self.cfg.ik_restarts if attempt == 0 else 1)
+                    if q_grasp is None:
+                        continue
+                    q_pre = solve_ik(self.m, self.scratch, a, P, q_grasp, self.rng, restarts=2)
+                    if q_pre is None:
+                        continue
+                    why = self._blocked_by(k, q_grasp, contact.part) or self._blocked_by(k, q_pre, None)
+                    if not why:
+                        found = (q_grasp, q_pre)
+                        break
+                    blocked[why] = blocked.get(why, 0) + 1
+                if found is None:
+                    reachable += bool(blocked)
                     continue
                 reachable += 1
-                if not (free_pre(q_pre) and free_grasp(q_grasp)):
-                    continue
+                q_grasp, q_pre = found
                 path = rrt_connect(q_now, q_pre, free_pre, a.joint_range[:, 0], a.joint_range[:, 1], self.rng,
                                    max_iters=self.cfg.planner_iters)
                 if path is not None:
                     return shortcut(path, free_pre, self.rng), P, T
+                blocked["no path found"] = blocked.get("no path found", 0) + 1
             if reachable == 0:
                 raise EpisodeFailure("ik_failed", f"arm{k}: no grasp pose of {len(cands)} candidates on part "
                                      f"{self.scene.part_names[contact.part]} is reachable")
-            raise EpisodeFailure("no_path", f"arm{k}: {reachable} reachable grasp poses, none collision-free "
-                                 "with a path from the current configuration")
+            why = ", ".join(f"{n}x {w}" for w, n in sorted(blocked.items()))
+            raise EpisodeFailure("no_path", f"arm{k}: {reachable} reachable grasp poses on part "
+                                 f"{self.scene.part_names[contact.part]}, none usable ({why})")
         finally:
             self.plan_seconds += time.perf_counter() - t0
 
     def execute_grasps(self, group: list[int], contacts: list[ContactTuple]) -> None:
-        plans = {k: self.plan_grasp(k, contacts[k]) for k in group}
-        # 1) follow the joint paths to the pre-grasp poses, all arms of the group together
-        segs = {k: _timed_path(path, self.cfg.arm_speed) for k, (path, _, _) in plans.items()}
-        duration = max(t[-1] for t, _ in segs.values())
+        poses = self.scene.part_poses(self.d)
+        mids = [np.mean(c.world(poses[c.part]), axis=0) for c in contacts]
         dt = self.m.opt.timestep * self.cfg.control_every
-        for i in range(int(np.ceil(duration / dt)) + 1):
-            for k, (times, qs) in segs.items():
-                q = _interp_path(times, qs, i * dt)
-                self.posture[k] = q
-                self.targets[k] = self._fk(k, q)
-            self.step(1)
-        for k, (_, P, _) in plans.items():
-            self.targets[k] = P
-        self.converge(group)
-        # 2) straight approach to the grasp poses, then close
+        plans = {}
+        # 1) one arm after the other (each planned around the others' actual configuration), follow
+        #    the joint path to the pre-grasp pose
+        for k in group:
+            plans[k] = self.plan_grasp(k, contacts[k], [m for j, m in enumerate(mids) if j != k])
+            times, qs = _timed_path(plans[k][0], self.cfg.arm_speed)
+            for i in range(int(np.ceil(times[-1] / dt)) + 1):
+                self.joint_target[k] = _interp_path(times, qs, i * dt)
+                self.step(1)
+            self.run_for(0.3)
+            self.joint_target[k] = None
+            self.posture[k] = qs[-1]
+            self.targets[k] = plans[k][1]
+            self.converge([k])
+        # 2) the group approaches and closes together
         n = max(1, int(self.cfg.approach_seconds / dt))
         for i in range(1, n + 1):
             for k, (_, P, T) in plans.items():
@@ -439,6 +545,7 @@ def run_episode(scene: Scene, contacts: list[ContactTuple], cfg: EpisodeConfig) 
     ep = _Episode(scene, cfg)
     cause, detail = "success", ""
     try:
+        ep.standby()
         ep.run_for(cfg.settle_seconds)
         for group in groups:
             ep.execute_grasps(group, contacts)
@@ -455,34 +562,36 @@ def run_episode(scene: Scene, contacts: list[ContactTuple], cfg: EpisodeConfig) 
         success=cause == "success", cause=cause, detail=detail, part_errors=pe, joint_errors=je,
         final_part_poses=scene.part_poses(ep.d), final_joints=scene.object_joints(ep.d), sim_steps=ep.steps,
         sim_seconds=float(ep.d.time), plan_seconds=ep.plan_seconds, wall_seconds=time.perf_counter() - t0,
-        tolerances={"pos_m": cfg.pos_tol, "rot_deg": cfg.rot_tol_deg, "joint_deg": cfg.joint_tol_deg})
+        tolerances={"pos_m": cfg.pos_tol, "rot_deg": cfg.rot_tol_deg, "joint_deg": cfg.joint_tol_deg},
+        trajectory=ep.trajectory)
+
+
+def assign_arms(scene: Scene, part_contacts: list[ContactTuple]) -> list[ContactTuple]:
+    """Contact tuples in arm order: arms take parts so that the total distance from arm base to grasp
+    point (at the initial state) is smallest — the parts of pliers overlap at the pivot, their
+    handles do not. ``part_contacts`` has one tuple per part."""
+    from itertools import permutations
+
+    n = len(scene.arms)
+    if len(part_contacts) != n:
+        raise ValueError(f"{len(part_contacts)} contact tuples for {n} arms: one arm per part")
+    poses = scene.initial.part_poses
+    mids = np.array([np.mean(c.world(poses[c.part]), axis=0) for c in part_contacts])
+    bases = np.array([a.base_pos for a in scene.arms])
+    best = min(permutations(range(n)), key=lambda perm: sum(np.linalg.norm(bases[k, :2] - mids[perm[k], :2])
+                                                            for k in range(n)))
+    return [part_contacts[best[k]] for k in range(n)]
 
 
 def demo_contacts(scene: Scene, demo_choice: int = 0) -> list[ContactTuple]:
-    """One seed-demo contact tuple per arm (part frame).
-
-    Arms take parts so that the total distance from arm base to part is smallest (arm k need not
-    hold part k); ``demo_choice`` picks among each part's demos (cyclically).
-    """
-    from itertools import permutations
-
+    """One seed-demo contact tuple per arm (part frame); ``demo_choice`` picks among each part's
+    demos (cyclically); arms are assigned by :func:`assign_arms`."""
     info = scene.asset
-    names = list(scene.part_names)
-    d = scene.reset()
-    poses = scene.part_poses(d)
-    n = len(scene.arms)
-    if n != len(names):
-        raise ValueError(f"{n} arms for {len(names)} parts: one arm per part")
-    centres = np.array([p[:3, 3] for p in poses])
-    bases = np.array([a.base_pos for a in scene.arms])
-    best = min(permutations(range(n)), key=lambda perm: sum(np.linalg.norm(bases[k, :2] - centres[perm[k], :2])
-                                                            for k in range(n)))
-    out = []
-    for k in range(n):
-        part = best[k]
-        demos = [dm for dm in info["seed_demos"] if dm["part"] == names[part]]
+    chosen = []
+    for part, name in enumerate(scene.part_names):
+        demos = [dm for dm in info["seed_demos"] if dm["part"] == name]
         if not demos:
-            raise ValueError(f"asset {info['name']} has no seed demo on part {names[part]}")
+            raise ValueError(f"asset {info['name']} has no seed demo on part {name}")
         dm = demos[demo_choice % len(demos)]
-        out.append(ContactTuple(part, np.array(dm["finger1"]), np.array(dm["finger2"]), dm["index1"], dm["index2"]))
-    return out
+        chosen.append(ContactTuple(part, np.array(dm["finger1"]), np.array(dm["finger2"]), dm["index1"], dm["index2"]))
+    return assign_arms(scene, chosen)

@@ -9,7 +9,9 @@ from scipy.spatial.transform import Rotation
 
 from vmao_data.articulation import Part
 
-FRICTION = (0.65, 0.005, 0.0001)  # sliding 0.65 as in the paper (section 4.1); torsional, rolling
+# Sliding 0.65 as in the paper (section 4.1). Torsional friction (a length: the contact patch scale)
+# 0.02 m, so a pinched handle does not spin freely about the closing axis like on a knife edge.
+FRICTION = (0.65, 0.02, 0.0001)
 HINGE_DAMPING = 0.05
 SLIDE_DAMPING = 2.0
 ARMATURE = 1e-4
