@@ -369,6 +369,178 @@ def render_pose_data_cmd(
                           f"({r.seconds:.1f} s)")
 
 
+@app.command("train")
+@cli_errors
+def train_cmd(
+    dataset: str = typer.Option(..., "--dataset", metavar="PATH@TAG", help="Frozen dataset version to train on."),
+    out: Path = typer.Option(..., help="Run folder (runs/NAME); an existing run with the same config resumes."),
+    model: str = typer.Option("cvae", help="cvae | top1."),
+    steps: int = typer.Option(2000, help="Total training steps (a resumed run continues up to this)."),
+    batch: int = typer.Option(8, help="Samples (episode, arm) per step."),
+    seed: int = typer.Option(0, help="Seed for initialisation, batch order, latent noise and the split."),
+    lr: float = typer.Option(1e-3, help="Adam learning rate."),
+    sigma: float = typer.Option(0.02, help="Width (m) of the Gaussian contact labels."),
+    val_fraction: float = typer.Option(0.2, help="Share of scenes held out for validation."),
+    val_every: int = typer.Option(100, help="Steps between validations (and logged contact maps)."),
+    checkpoint_every: int = typer.Option(100, help="Steps between checkpoints."),
+    device: str = typer.Option("auto", help="auto | cpu | cuda."),
+    allow_unfrozen: bool = typer.Option(False, "--allow-unfrozen",
+                                        help="Allow a plain path or branch (not a tag): the run is not reproducible."),
+    rrd: Optional[Path] = typer.Option(None, help="Rerun recording (default OUT/train.rrd)."),
+    no_rrd: bool = typer.Option(False, "--no-rrd", help="Write no Rerun recording."),
+    model_config: Optional[Path] = typer.Option(None, help="JSON file of ModelConfig fields (default: the paper's)."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+):
+    """Train the contact model (CVAE or Top-1) from a frozen dataset version, with checkpoints and a Rerun log."""
+    import os
+
+    import icechunk
+
+    from vmao_model.cvae import ModelConfig
+    from vmao_model.train import TrainConfig, TrainError, train
+
+    if "ICECHUNK_LOG" not in os.environ:
+        icechunk.set_logs_filter("error")
+    mc = ModelConfig()
+    if model_config is not None:
+        from vmao_model.checkpoint import model_config_from_dict
+
+        try:
+            mc = model_config_from_dict(json.loads(model_config.read_text()))
+        except (OSError, json.JSONDecodeError) as e:
+            raise TrainError(f"cannot read model config {model_config}: {e}") from None
+    cfg = TrainConfig(dataset=dataset, out=out, model=model, steps=steps, batch=batch, seed=seed, lr=lr, sigma=sigma,
+                      val_fraction=val_fraction, val_every=val_every, checkpoint_every=checkpoint_every,
+                      allow_unfrozen=allow_unfrozen, device=device, rerun=not no_rrd, rrd=rrd, model_config=mc)
+    with progress() as bar:
+        task = bar.add_task(f"train {model}", total=steps)
+
+        def on_step(step: int, total: int, losses: dict) -> None:
+            loss = f" loss {losses['total']:.4f}" if losses else ""
+            bar.update(task, completed=step, total=total, description=f"train {model}{loss}")
+
+        r = train(cfg, on_step=on_step)
+    result = r.to_dict()
+    val = f", val {r.val['total']:.4f}" if r.val else ""
+    emit(result, as_json, f"{r.out}: step {r.step} (from {r.resumed_from}) on {r.device}, loss "
+                          f"{r.final.get('total', float('nan')):.4f}{val}; snapshot {r.dataset['snapshot_id']}; "
+                          f"checkpoint {r.checkpoint}")
+
+
+@app.command("run")
+@cli_errors
+def run_cmd(
+    pipeline: Path = typer.Argument(..., help="Pipeline file (pipelines/NAME.toml)."),
+    workdir: Optional[Path] = typer.Option(None, help="Work folder (default: the file's, or out/pipelines/NAME)."),
+    force: bool = typer.Option(False, help="Rerun every stage even if its inputs are unchanged."),
+    as_json: bool = typer.Option(False, "--json"),
+):
+    """Run a staged pipeline file; stages whose inputs' hash is unchanged are skipped."""
+    import dataclasses
+
+    from vmao_data.pipeline import PipelineConfig, run_pipeline
+
+    _dataset_logs()
+
+    def on_stage(i: int, kind: str, status: str) -> None:
+        if status == "start":
+            err.print(f"stage {i} {kind} ...", highlight=False)
+        else:
+            err.print(f"stage {i} {kind}: {status}", highlight=False)
+
+    reports = run_pipeline(PipelineConfig(file=pipeline, workdir=workdir, force=force), on_stage=on_stage)
+    out = {"pipeline": str(pipeline), "stages": [dataclasses.asdict(r) for r in reports]}
+    emit(out, as_json, "\n".join(f"{r.index} {r.kind:13s} {r.status:8s} {json.dumps(r.outputs, sort_keys=True)}"
+                                   for r in reports))
+
+
+@app.command("explore")
+@cli_errors
+def explore_cmd(
+    dataset: str = typer.Option(..., help="Dataset location: a folder, or s3://bucket/prefix (AWS_* env)."),
+    asset: str = typer.Option(..., help="Built asset name."),
+    robot: str = typer.Option("sawyer", help="sawyer | panda"),
+    arms: int = typer.Option(2, help="Number of arms (one per part)."),
+    order: str = typer.Option("sequential", help="sequential | parallel | sequential-parallel"),
+    successes: int = typer.Option(16, help="Stop after this many explored successes."),
+    max_trials: Optional[int] = typer.Option(None, help="Trial budget (default 10 x successes)."),
+    radius: float = typer.Option(0.01, help="Algorithm 1's neighbourhood radius r (m)."),
+    workers: int = typer.Option(1, help="Worker processes (or Ray CPUs)."),
+    backend: str = typer.Option("local", help="local | ray"),
+    ray_address: Optional[str] = typer.Option(None, help="Join this Ray cluster (default: start a local one)."),
+    batch_size: int = typer.Option(8, help="Trials per round = per commit."),
+    scan_points: int = typer.Option(2048, help="Points per stored scan."),
+    scan_width: int = typer.Option(320, help="Scan camera image width."),
+    scan_height: int = typer.Option(240, help="Scan camera image height."),
+    seed: int = typer.Option(0),
+    resume: bool = typer.Option(False, help="Continue an interrupted run with the same config."),
+    assets: Path = typer.Option(DEFAULT_ASSETS, help="Built assets folder."),
+    as_json: bool = typer.Option(False, "--json"),
+):
+    """Algorithm 1: explore contact tuples around the seed demos, record every trial in a dataset."""
+    from vmao_data.explore import ExploreConfig, explore
+
+    _dataset_logs()
+    cfg = ExploreConfig(dataset=dataset, asset=asset, assets_dir=assets, robot=robot, arms=arms, order=order,
+                        successes=successes, max_trials=max_trials, radius=radius, seed=seed, workers=workers,
+                        backend=backend, ray_address=ray_address, batch_size=batch_size, scan_points=scan_points,
+                        scan_width=scan_width, scan_height=scan_height, resume=resume)
+    with progress() as bar:
+        task = bar.add_task("explore", total=cfg.budget())
+
+        def on_round(done: int, found: int, budget: int) -> None:
+            bar.update(task, completed=done, description=f"explore: {found}/{successes} successes")
+
+        r = explore(cfg, on_round=on_round)
+    out = dataclasses_asdict(r)
+    emit(out, as_json, f"{r.dataset}: {r.episodes} episodes, {r.successes} successes "
+         f"({r.trials_run} trials now, {r.wall_seconds:.1f} s; snapshot {r.snapshot_id})")
+
+
+def dataclasses_asdict(obj) -> dict:
+    import dataclasses
+
+    return dataclasses.asdict(obj)
+
+
+@app.command("execute")
+@cli_errors
+def execute_cmd(
+    asset: str = typer.Option(..., help="Built asset name."),
+    robot: str = typer.Option("sawyer", help="sawyer | panda"),
+    arms: int = typer.Option(2, help="Number of arms (one per part)."),
+    order: str = typer.Option("sequential", help="sequential | parallel | sequential-parallel"),
+    seed: int = typer.Option(0, help="Scene and episode seed."),
+    contacts: str = typer.Option("demo", help="'demo' (the asset's seed demos) or a JSON file."),
+    assets: Path = typer.Option(DEFAULT_ASSETS, help="Built assets folder."),
+    rrd: Optional[Path] = typer.Option(None, help="Write the episode to this Rerun .rrd file."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+):
+    """Run one manipulation episode (grasp, OCAO move) and report its outcome."""
+    from vmao_data.episode import ORDERS, EpisodeConfig
+    from vmao_data.execute import ExecuteConfig, execute
+    from vmao_data.scene import SceneConfig
+
+    if order not in ORDERS:
+        raise VmaoError(f"unknown grasp order {order!r}; one of {', '.join(ORDERS)}")
+    cfg = ExecuteConfig(scene=SceneConfig(asset=asset, assets_dir=assets, robot=robot, n_arms=arms, seed=seed),
+                        episode=EpisodeConfig(order=order, seed=seed), contacts=contacts, rrd=rrd)
+    with err.status(f"executing {asset} with {arms} x {robot}, {order}, seed {seed}") if err.is_terminal \
+            else _nullcontext():
+        result = execute(cfg)
+    s = result.summary()
+    if rrd is not None:
+        s["rrd"] = str(rrd)
+    emit(s, as_json, f"{'success' if s['success'] else s['cause']}: {s['detail'] or 'within tolerance'} "
+         f"({s['sim_seconds']} s simulated, {s['wall_seconds']} s wall)")
+
+
+def _nullcontext():
+    import contextlib
+
+    return contextlib.nullcontext()
+
+
 def main() -> None:
     app()
 

@@ -1,0 +1,179 @@
+"""RGB-D scans: metric depth, camera models, fusion and labels, determinism, the CLI and Rerun output."""
+
+import json
+
+import mujoco
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from vmao_data.cli import app
+from vmao_data.rendering import RGBDRenderer, cam_to_world, project
+from vmao_data.scan import CanonicalCloud, Scan, ScanConfig, ScanError, scan_scene
+from vmao_data.scene import SceneConfig, build_scene
+
+SMALL = ScanConfig(width=160, height=120, n_points=2048, keep_images=True)
+
+
+@pytest.fixture(scope="module")
+def scene(catalog_assets):
+    return build_scene(SceneConfig(asset="laptop_b", assets_dir=catalog_assets, seed=2))
+
+
+@pytest.fixture(scope="module")
+def scan(scene):
+    return scan_scene(scene, SMALL)
+
+
+def test_depth_is_metric_and_matches_mujoco_renderer(scene):
+    m, d = scene.model, scene.data
+    W, H = 160, 120
+    with RGBDRenderer(m, W, H) as r:
+        ref = mujoco.Renderer(m, H, W)
+        try:
+            for cam in scene.camera_names[:2]:
+                f = r.render(d, cam)
+                ref.update_scene(d, cam, r.option)
+                ref.enable_depth_rendering()
+                depth = ref.render()
+                ref.enable_segmentation_rendering()
+                seg = ref.render()
+                ok = f.depth > 0
+                assert ok.mean() > 0.5
+                np.testing.assert_array_equal(f.depth[ok], depth[ok])  # mujoco.Renderer's metric depth
+                geom = np.where(seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM, seg[..., 0], -1)
+                np.testing.assert_array_equal(f.geom, geom)
+        finally:
+            ref.close()
+        # metres along the optical axis: a ray through pixel (u, v) hits at depth * |K^-1 [u v 1]|
+        cam = m.camera(scene.camera_names[0]).id
+        K, T = r.K(cam), cam_to_world(d, cam)
+        f = r.render(d, cam)
+        rng = np.random.default_rng(0)
+        hits = 0
+        for u, v in zip(rng.integers(0, W, 200), rng.integers(0, H, 200)):
+            ray = T[:3, :3] @ np.array([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], 1.0])
+            gid = np.zeros(1, np.int32)
+            dist = mujoco.mj_ray(m, d, T[:3, 3], ray / np.linalg.norm(ray), r.option.geomgroup, 1, -1, gid)
+            if dist > 0 and f.depth[v, u] > 0:
+                assert dist / np.linalg.norm(ray) == pytest.approx(f.depth[v, u], abs=1e-4)
+                assert gid[0] == f.geom[v, u]
+                hits += 1
+        assert hits > 100
+
+
+def test_scan_arrays_and_labels(scene, scan):
+    n = SMALL.n_points
+    assert scan.xyz.shape == (n, 3) and scan.xyz.dtype == np.float32
+    assert scan.rgb.shape == (n, 3) and scan.rgb.dtype == np.uint8
+    assert scan.part.dtype == np.int16 and scan.affordance.dtype == bool and scan.from_mesh.dtype == bool
+    assert set(np.unique(scan.part)) == {-1, 0, 1}
+    assert np.all(scan.xyz >= scan.crop[0] - 1e-6) and np.all(scan.xyz <= scan.crop[1] + 1e-6)
+    assert not scan.affordance[scan.part < 0].any()
+    assert np.all(scan.part[scan.from_mesh] >= 0)
+    for p in (0, 1):  # each part seen by the cameras and present as mesh points
+        assert ((scan.part == p) & ~scan.from_mesh).sum() > 30 and ((scan.part == p) & scan.from_mesh).sum() > 30
+    assert scan.K.shape == (4, 3, 3) and scan.world_to_cam.shape == (4, 4, 4)
+    np.testing.assert_allclose(scan.K[0], [[144.85, 0, 79.5], [0, 144.85, 59.5], [0, 0, 1]], atol=0.01)  # fovy 45
+    np.testing.assert_allclose(scan.part_poses, scene.initial.part_poses)
+    # camera points on the object lie on its surface (exact point-to-mesh distance)
+    from vmao_data.pose_estimation import PartModel
+    for p, name in enumerate(scan.part_names):
+        sel = (scan.part == p) & ~scan.from_mesh
+        T = scan.part_poses[p]
+        local = (scan.xyz[sel].astype(np.float64) - T[:3, 3]) @ T[:3, :3]
+        dist = PartModel.load(scene.asset, name, 100).distance(local)
+        assert np.quantile(dist, 0.99) < 1e-3
+        # affordance labels of camera points come from the nearest canonical point: both kinds occur
+        assert 0.05 < scan.affordance[sel].mean() < 0.95
+    # background points: the table top (z = table height) dominates
+    bg = scan.xyz[scan.part < 0]
+    assert np.mean(np.abs(bg[:, 2] - scene.table_top_z) < 2e-3) > 0.5
+
+
+def test_sampling_is_uniform(scan):
+    """FPS: no two points closer than a fraction of the typical spacing (unlike the raw fused cloud)."""
+    from scipy.spatial import cKDTree
+    d, _ = cKDTree(scan.xyz).query(scan.xyz, k=2)
+    nn = d[:, 1]
+    assert nn.min() > 0.2 * np.median(nn)
+
+
+def test_cameras_project_the_object_onto_its_segmentation(scene, scan):
+    """K and world_to_cam (OpenCV) put unoccluded object-mesh points on pixels of the same part."""
+    cloud = CanonicalCloud.load(scene.asset)
+    pts = cloud.world(scan.part_poses).astype(np.float64)
+    for i in range(len(scan.camera_names)):
+        pc = pts @ scan.world_to_cam[i][:3, :3].T + scan.world_to_cam[i][:3, 3]
+        uv = np.round(project(pc, scan.K[i])).astype(int)
+        w, h = scan.image_size
+        inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+        depth = scan.frames[i].depth[uv[inside, 1], uv[inside, 0]]
+        visible = (depth > 0) & (pc[inside, 2] <= depth + 0.004)
+        labels = scan.part_images[i][uv[inside, 1], uv[inside, 0]][visible]
+        assert visible.sum() > 100
+        assert np.mean(labels == cloud.part[inside][visible]) > 0.9
+
+
+def test_same_seed_same_scan_other_seed_differs(catalog_assets, scene, scan, tmp_path):
+    again = scan_scene(build_scene(SceneConfig(asset="laptop_b", assets_dir=catalog_assets, seed=2)), SMALL)
+    for k, v in scan.arrays().items():
+        np.testing.assert_array_equal(again.arrays()[k], v, err_msg=k)
+    scan.save(tmp_path / "a.npz")
+    again.save(tmp_path / "b.npz")
+    assert (tmp_path / "a.npz").read_bytes() == (tmp_path / "b.npz").read_bytes()
+    other = scan_scene(build_scene(SceneConfig(asset="laptop_b", assets_dir=catalog_assets, seed=5)), SMALL)
+    assert not np.array_equal(other.xyz, scan.xyz)
+    assert other.seed == 5 and scan.seed == 2
+
+
+def test_save_and_load_round_trip(scan, tmp_path):
+    scan.save(tmp_path / "s.npz")
+    back = Scan.load(tmp_path / "s.npz")
+    for k, v in scan.arrays().items():
+        np.testing.assert_array_equal(back.arrays()[k], v, err_msg=k)
+    with np.load(tmp_path / "s.npz") as z:
+        assert {"xyz", "rgb", "part", "affordance", "K", "world_to_cam", "seed"} <= set(z.files)
+        assert z["xyz"].dtype == np.float32 and z["rgb"].dtype == np.uint8 and z["part"].dtype == np.int16
+    assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_too_few_points_is_a_clear_error(scene):
+    with pytest.raises(ScanError, match="fewer than n_points=100000"):
+        scan_scene(scene, ScanConfig(width=64, height=48, n_points=100000))
+
+
+def test_cli_scan_json_and_rerun(catalog_assets, tmp_path):
+    out, rrd = tmp_path / "scan.npz", tmp_path / "scan.rrd"
+    result = CliRunner().invoke(app, ["scan", "--asset", "pliers_a", "--robot", "panda", "--arms", "2", "--seed", "1",
+                                      "--out", str(out), "--rrd", str(rrd), "--assets", str(catalog_assets),
+                                      "--width", "160", "--height", "120", "--points", "1024", "--json"])
+    assert result.exit_code == 0, result.output
+    info = json.loads(result.stdout)
+    assert info["points"] == 1024 and info["seed"] == 1 and info["robot"] == "panda"
+    assert set(info["part_points"]) == {"link_0", "link_1"} and min(info["part_points"].values()) > 0
+    assert set(info["timings_s"]) >= {"render", "fuse", "sample", "total"}
+    with np.load(out) as z:
+        assert z["xyz"].shape == (1024, 3) and int(z["seed"][0]) == 1
+    import rerun as rr
+
+    rec = rr.dataframe.load_recording(str(rrd))
+    entities = {str(c.entity_path) for c in rec.schema().component_columns()}
+    assert {"/world/scan/rgb", "/world/scan/parts", "/world/cameras/scan0", "/world/cameras/scan0/rgb",
+            "/world/cameras/scan0/depth"} <= entities
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--asset", "spoon"], "unknown asset 'spoon'"),
+    (["--asset", "pliers_a", "--robot", "ur5"], "unknown robot 'ur5'"),
+    (["--asset", "pliers_a", "--out", "{file}/scan.npz"], "does not exist"),
+])
+def test_cli_scan_bad_input(catalog_assets, tmp_path, args, message):
+    (tmp_path / "file").write_text("not a folder")
+    args = [a.replace("{file}", str(tmp_path / "file")) for a in args]
+    if "--out" not in args:
+        args += ["--out", str(tmp_path / "scan.npz")]
+    result = CliRunner().invoke(app, ["scan", "--assets", str(catalog_assets), *args])
+    assert result.exit_code == 2
+    assert message in result.output and result.output.strip().count("\n") == 0
+    assert not (tmp_path / "scan.npz").exists()

@@ -1,0 +1,191 @@
+"""The multi-arm scene: layout, arms, object placement on the table, goal ghost, determinism."""
+
+import mujoco
+import numpy as np
+import pytest
+
+from vmao_data.errors import AssetError, VmaoError
+from vmao_data.scene import SceneConfig, SceneError, build_scene
+
+
+@pytest.fixture(scope="module")
+def sawyer2(catalog_assets):
+    return build_scene(SceneConfig(asset="pliers_a", assets_dir=catalog_assets, robot="sawyer", n_arms=2, seed=3))
+
+
+@pytest.fixture(scope="module")
+def panda3(catalog_assets):
+    return build_scene(SceneConfig(asset="three_sticks", assets_dir=catalog_assets, robot="panda", n_arms=3, seed=1))
+
+
+def lowest_collision_z(scene, data):
+    m = scene.model
+    low = np.inf
+    for g in np.flatnonzero((scene.geom_part >= 0) & (m.geom_contype > 0)):
+        mid = m.geom_dataid[g]
+        v = m.mesh_vert[m.mesh_vertadr[mid]:m.mesh_vertadr[mid] + m.mesh_vertnum[mid]]
+        low = min(low, float((v @ data.geom_xmat[g].reshape(3, 3).T + data.geom_xpos[g])[:, 2].min()))
+    return low
+
+
+def heading(scene, data, arm):
+    """Unit x axis of the arm's base body in the world (the direction the arm faces)."""
+    return data.xmat[scene.model.body(arm.base_body).id].reshape(3, 3)[:, 0]
+
+
+def test_two_arms_side_by_side_facing_the_table(sawyer2):
+    s, d = sawyer2, sawyer2.data
+    assert len(s.arms) == 2
+    a, b = s.arms
+    np.testing.assert_allclose(a.base_pos, [-0.56, -0.25, 0.912], atol=1e-6)
+    np.testing.assert_allclose(b.base_pos, [-0.56, 0.25, 0.912], atol=1e-6)
+    for arm in s.arms:
+        np.testing.assert_allclose(heading(s, d, arm), [1, 0, 0], atol=1e-6)  # both face +x, the table
+        assert arm.robot == "sawyer" and arm.gripper == "RethinkGripper"
+        np.testing.assert_allclose(d.qpos[arm.qpos_adr], arm.init_qpos)  # robosuite's neutral pose
+        # the gripper starts above the table, away from the object
+        eef = d.site_xpos[arm.eef_site_id]
+        assert eef[2] > s.table_top_z + 0.15
+        assert np.linalg.norm(eef[:2] - s.initial.part_poses[0][:2, 3]) > 0.05
+
+
+def test_arm_actuators_are_torque_motors_on_the_arm_joints(sawyer2):
+    m = sawyer2.model
+    for arm in sawyer2.arms:
+        assert len(arm.joint_ids) == len(arm.actuator_ids) == 7
+        assert list(m.actuator_trnid[arm.actuator_ids, 0]) == list(arm.joint_ids)
+        assert np.all(m.actuator_trntype[arm.actuator_ids] == mujoco.mjtTrn.mjTRN_JOINT)
+        assert np.all(m.actuator_biastype[arm.actuator_ids] == mujoco.mjtBias.mjBIAS_NONE)
+        np.testing.assert_allclose(m.actuator_gainprm[arm.actuator_ids, 0], 1.0)
+        assert np.all(m.actuator_ctrlrange[arm.actuator_ids, 1] > 0)
+        # grippers keep robosuite's position actuators on the finger joints
+        finger_joints = {m.jnt_qposadr[j] for j in m.actuator_trnid[arm.gripper_actuator_ids, 0]}
+        assert finger_joints == set(arm.gripper_qpos_adr)
+        assert np.all(m.actuator_biastype[arm.gripper_actuator_ids] == mujoco.mjtBias.mjBIAS_AFFINE)
+        for side in ("left", "right"):
+            names = [m.geom(g).name for g in arm.finger_geom_ids[side]]
+            assert names == list(arm.finger_geoms[side]) and all(n.startswith(f"gripper{arm.index}_") for n in names)
+        assert m.site(arm.eef_site_id).name == arm.eef_site == f"gripper{arm.index}_grip_site"
+        np.testing.assert_array_equal(arm.dof_adr, m.jnt_dofadr[arm.joint_ids])
+
+
+def test_third_arm_faces_the_other_way(panda3):
+    s, d = panda3, panda3.data
+    assert [a.robot for a in s.arms] == ["panda"] * 3 and s.arms[0].gripper == "PandaGripper"
+    np.testing.assert_allclose(s.arms[2].base_pos[:2], [0.56, 0.0], atol=1e-6)
+    np.testing.assert_allclose(heading(s, d, s.arms[2]), [-1, 0, 0], atol=1e-6)
+    np.testing.assert_allclose(heading(s, d, s.arms[0]), [1, 0, 0], atol=1e-6)
+    assert len({int(a) for arm in s.arms for a in arm.actuator_ids}) == 21
+
+
+@pytest.mark.parametrize("which", ["sawyer2", "panda3"])
+def test_object_within_reach_of_every_arm(which, request):
+    s = request.getfixturevalue(which)
+    for config in (s.initial, s.goal):
+        centre = config.part_poses[:, :3, 3].mean(0)
+        for arm in s.arms:
+            assert np.linalg.norm(arm.base_pos - centre) < 0.8
+
+
+def test_object_rests_on_a_box_table_and_settles(sawyer2):
+    s = sawyer2
+    m = s.model
+    assert m.geom_type[s.table_geom_id] == mujoco.mjtGeom.mjGEOM_BOX  # not a plane
+    d = s.reset()
+    assert abs(lowest_collision_z(s, d) - s.table_top_z) < 1e-5  # touching the top at the start
+    before = s.part_poses(d)
+    s.settle(d, 0.5)
+    after = s.part_poses(d)
+    assert np.abs(after[:, :3, 3] - before[:, :3, 3]).max() < 2e-3
+    for A, B in zip(before, after):
+        assert np.degrees(np.arccos(np.clip((np.trace(A[:3, :3].T @ B[:3, :3]) - 1) / 2, -1, 1))) < 2.0
+    assert np.abs(d.qvel[s.object_dof_adr]).max() < 0.05
+    table_contacts = [c for c in d.contact[:d.ncon]
+                      if s.table_geom_id in (c.geom1, c.geom2) and max(s.geom_part[c.geom1], s.geom_part[c.geom2]) >= 0]
+    assert len(table_contacts) >= 3
+    for arm in s.arms:  # hold_arms kept them still
+        assert np.abs(d.qpos[arm.qpos_adr] - arm.init_qpos).max() < 1e-3
+
+
+def test_initial_and_goal_configurations(sawyer2):
+    s, d = sawyer2, sawyer2.data
+    ranges = np.array([j["range"] for j in s.asset["joints"]])
+    for config in (s.initial, s.goal):
+        assert config.part_poses.shape == (2, 4, 4) and config.joints.shape == (1,)
+        assert np.all((config.joints >= ranges[:, 0]) & (config.joints <= ranges[:, 1]))
+        hx, hy = s.cfg.place_half_extent
+        assert abs(config.object_pose[0, 3]) <= hx + 1e-9 and abs(config.object_pose[1, 3]) <= hy + 1e-9
+    # the data is the initial configuration
+    np.testing.assert_allclose(d.qpos[s.object_qpos_adr], s.initial.qpos)
+    np.testing.assert_allclose(s.part_poses(d), s.initial.part_poses, atol=1e-9)
+    np.testing.assert_allclose(s.object_joints(d), s.initial.joints)
+    # the goal is a small rigid motion on the table plus new joint values
+    shift = np.linalg.norm(s.goal.object_pose[:2, 3] - s.initial.object_pose[:2, 3])
+    assert 0 < shift <= np.sqrt(2) * s.cfg.goal_shift + 1e-9
+    assert not np.allclose(s.goal.joints, s.initial.joints)
+    assert s.goal.object_pose[2, 3] == pytest.approx(s.initial.object_pose[2, 3], abs=0.01)
+    # resting: placed like the initial configuration, its lowest hull vertex on the table top
+    g = s.reset()
+    s.set_object(g, s.goal)
+    assert abs(lowest_collision_z(s, g) - s.table_top_z) < 1e-5
+
+
+def test_goal_ghost_is_translucent_static_and_collision_free(sawyer2):
+    s, d = sawyer2, sawyer2.data
+    m = s.model
+    for i, b in enumerate(s.ghost_body_ids):
+        assert m.body_jntnum[b] == 0 and m.body_parentid[b] == 0 and m.body_mocapid[b] == -1  # static world body
+        np.testing.assert_allclose(d.xpos[b], s.goal.part_poses[i][:3, 3], atol=1e-5)
+        np.testing.assert_allclose(d.xmat[b].reshape(3, 3), s.goal.part_poses[i][:3, :3], atol=1e-5)
+        geoms = np.flatnonzero(m.geom_bodyid == b)
+        visual = np.flatnonzero((m.geom_bodyid == s.part_body_ids[i]) & (m.geom_contype == 0))
+        assert len(geoms) == len(visual) > 0
+        assert np.all(m.geom_contype[geoms] == 0) and np.all(m.geom_conaffinity[geoms] == 0)
+        np.testing.assert_allclose(m.geom_rgba[geoms, 3], 0.3)
+        assert np.all(m.geom_group[geoms] == 2)
+        np.testing.assert_array_equal(m.geom_dataid[geoms], m.geom_dataid[visual])  # the same meshes
+
+
+def test_same_seed_same_xml_and_state_other_seed_differs(catalog_assets, sawyer2):
+    again = build_scene(SceneConfig(asset="pliers_a", assets_dir=catalog_assets, robot="sawyer", n_arms=2, seed=3))
+    assert again.xml.encode() == sawyer2.xml.encode()
+    np.testing.assert_array_equal(again.data.qpos, sawyer2.data.qpos)
+    other = build_scene(SceneConfig(asset="pliers_a", assets_dir=catalog_assets, robot="sawyer", n_arms=2, seed=4))
+    assert other.xml != sawyer2.xml
+    assert not np.allclose(other.data.qpos, sawyer2.data.qpos)
+    # the XML is self-contained: it reloads to the same model, with the initial state as keyframe 0
+    m = mujoco.MjModel.from_xml_string(sawyer2.xml)
+    assert (m.nq, m.nu, m.nbody, m.ngeom, m.ncam) == (sawyer2.model.nq, sawyer2.model.nu, sawyer2.model.nbody,
+                                                      sawyer2.model.ngeom, sawyer2.model.ncam)
+    assert m.opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL
+    np.testing.assert_array_equal(m.key_qpos[0], sawyer2.data.qpos)
+    np.testing.assert_array_equal(m.body_pos, sawyer2.model.body_pos)
+
+
+def test_reset_gives_independent_fresh_data(sawyer2):
+    d1 = sawyer2.reset()
+    d1.qpos[:] += 0.1
+    d2 = sawyer2.reset()
+    np.testing.assert_array_equal(d2.qpos, sawyer2.data.qpos)
+    np.testing.assert_array_equal(d2.ctrl, sawyer2.model.key_ctrl[0])
+
+
+def test_scan_cameras_look_at_the_object(sawyer2):
+    s, d = sawyer2, sawyer2.data
+    assert s.camera_names == ("scan0", "scan1", "scan2", "scan3")
+    centre = s.initial.part_poses[:, :3, 3].mean(0)
+    for name in s.camera_names:
+        c = s.model.camera(name).id
+        forward = -d.cam_xmat[c].reshape(3, 3)[:, 2]  # MuJoCo cameras look along -z
+        to_obj = centre - d.cam_xpos[c]
+        assert np.degrees(np.arccos(forward @ to_obj / np.linalg.norm(to_obj))) < 5
+
+
+def test_bad_configuration(catalog_assets):
+    with pytest.raises(SceneError, match="unknown robot 'ur5'"):
+        build_scene(SceneConfig(asset="pliers_a", assets_dir=catalog_assets, robot="ur5"))
+    with pytest.raises(SceneError, match="n_arms must be 2 or 3"):
+        build_scene(SceneConfig(asset="pliers_a", assets_dir=catalog_assets, n_arms=4))
+    with pytest.raises(AssetError, match="unknown asset 'spoon'") as e:
+        build_scene(SceneConfig(asset="spoon", assets_dir=catalog_assets))
+    assert isinstance(e.value, VmaoError)

@@ -1,0 +1,273 @@
+"""Scan stage: K RGB-D views of a scene -> one fused, labelled, uniformly sampled point cloud.
+
+``scan_scene(scene, ScanConfig) -> Scan`` (paper 3.4):
+
+1. render each scan camera (``Scene.camera_names``): colour, metric depth, geom ids;
+2. back-project every pixel with depth into the world frame, keep those inside the crop box (the
+   object's xy bounding box ± ``crop_margin``, from just below the table top to ``crop_height``
+   above it); a pixel's part is its geom's part (``Scene.geom_part``, -1 for table, robots, ...);
+3. merge the object-mesh points: the canonical part clouds of ``points.npz`` moved by the current
+   part poses ("to ensure the object contact point is present in the point cloud");
+4. farthest point sampling (``fpsample``) down to ``n_points`` for uniform density.
+
+Per point: ``xyz [N, 3] f4`` (world, metres), ``rgb [N, 3] u1``, ``part [N] i2`` (asset part index,
+-1 background), ``affordance [N] bool`` (object-mesh points: from ``points.npz``; camera points: that
+of the nearest canonical point of their part), ``from_mesh [N] bool``. :meth:`Scan.save` writes them
+with the cameras (``K [C, 3, 3]``, ``world_to_cam [C, 4, 4]``, OpenCV), the ground-truth part poses
+and joints at scan time, and the seed (``seed [1]``), byte-deterministically.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import fpsample
+import mujoco
+import numpy as np
+from scipy.spatial import cKDTree
+
+from vmao_data.errors import VmaoError
+from vmao_data.manifest import save_npz
+from vmao_data.rendering import RGBDRenderer, backproject_pixels, cam_to_world, invert
+from vmao_data.scene import Scene
+
+SCAN_FORMAT = 1
+# Rerun display colours: background, then one per part.
+PART_COLOURS = np.array([(128, 128, 128), (230, 60, 60), (60, 120, 230), (240, 200, 40), (60, 200, 90),
+                         (200, 80, 220)], np.uint8)
+
+
+class ScanError(VmaoError):
+    """A scan that cannot be made or written."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ScanConfig:
+    """Image size, output size and crop. Lengths in metres."""
+
+    width: int = 640
+    height: int = 480
+    n_points: int = 8192
+    crop_margin: float = 0.10  # around the object's xy bounding box
+    crop_height: float = 0.30  # above the table top
+    crop_below: float = 0.01  # below the table top (keeps the table surface)
+    merge_mesh_points: bool = True
+    fps_bucket_height: int = 7  # fpsample's kd-tree height (bucket size 2**h)
+    keep_images: bool = False  # keep the rendered frames on the Scan (for Rerun)
+
+
+@dataclasses.dataclass
+class Scan:
+    """A fused scan. Arrays as in the module docstring; ``frames`` only with ``keep_images``."""
+
+    xyz: np.ndarray  # [N, 3] f4 world
+    rgb: np.ndarray  # [N, 3] u1
+    part: np.ndarray  # [N] i2, -1 background
+    affordance: np.ndarray  # [N] bool
+    from_mesh: np.ndarray  # [N] bool: merged object-mesh point (not seen by a camera)
+    K: np.ndarray  # [C, 3, 3]
+    world_to_cam: np.ndarray  # [C, 4, 4] OpenCV
+    camera_names: tuple[str, ...]
+    image_size: tuple[int, int]  # (width, height)
+    crop: np.ndarray  # [2, 3] min and max corner of the crop box
+    part_poses: np.ndarray  # [P, 4, 4] ground-truth part poses at scan time
+    joints: np.ndarray  # [J] ground-truth joint values at scan time
+    asset: str
+    part_names: tuple[str, ...]
+    seed: int
+    timings: dict = dataclasses.field(default_factory=dict)  # seconds: render, fuse, sample
+    frames: list | None = None  # [C] rendering.Frame
+    part_images: list | None = None  # [C] [H, W] i2 part index per pixel, -1 elsewhere
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {"xyz": self.xyz, "rgb": self.rgb, "part": self.part, "affordance": self.affordance,
+                "from_mesh": self.from_mesh, "K": self.K, "world_to_cam": self.world_to_cam,
+                "camera_names": np.array(self.camera_names), "image_size": np.array(self.image_size, np.int32),
+                "crop": self.crop, "part_poses": self.part_poses, "joints": self.joints,
+                "asset": np.array([self.asset]), "part_names": np.array(self.part_names),
+                "seed": np.array([self.seed], np.int64), "format": np.array([SCAN_FORMAT], np.int32)}
+
+    def save(self, path: Path) -> None:
+        """Write the npz atomically (temp file in the same folder, then rename)."""
+        path = Path(path)
+        try:
+            fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        except OSError as e:
+            raise ScanError(f"cannot write {path}: {e.strerror or e}") from None
+        os.close(fd)
+        try:
+            save_npz(Path(tmp), **self.arrays())
+            os.replace(tmp, path)
+        except OSError as e:
+            Path(tmp).unlink(missing_ok=True)
+            raise ScanError(f"cannot write {path}: {e.strerror or e}") from None
+
+    @classmethod
+    def load(cls, path: Path) -> "Scan":
+        try:
+            z = np.load(path, allow_pickle=False)
+        except (OSError, ValueError) as e:
+            raise ScanError(f"cannot read scan {path}: {e}") from None
+        with z:
+            return cls(xyz=z["xyz"], rgb=z["rgb"], part=z["part"], affordance=z["affordance"],
+                       from_mesh=z["from_mesh"], K=z["K"], world_to_cam=z["world_to_cam"],
+                       camera_names=tuple(str(s) for s in z["camera_names"]),
+                       image_size=tuple(int(v) for v in z["image_size"]), crop=z["crop"],
+                       part_poses=z["part_poses"], joints=z["joints"], asset=str(z["asset"][0]),
+                       part_names=tuple(str(s) for s in z["part_names"]), seed=int(z["seed"][0]))
+
+
+@dataclasses.dataclass(frozen=True)
+class CanonicalCloud:
+    """``points.npz`` of an asset: per-part clouds in each part's body frame."""
+
+    xyz: np.ndarray  # [M, 3] f4
+    rgb: np.ndarray  # [M, 3] u1
+    normal: np.ndarray  # [M, 3] f4
+    part: np.ndarray  # [M] i2
+    affordance: np.ndarray  # [M] bool
+
+    @classmethod
+    def load(cls, asset: dict) -> "CanonicalCloud":
+        path = Path(asset["dir"]) / asset["points"]
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                return cls(z["xyz"], z["rgb"], z["normal"], z["part"], z["affordance"])
+        except (OSError, KeyError, ValueError) as e:
+            raise ScanError(f"cannot read {path}: {e}") from None
+
+    def world(self, part_poses: np.ndarray) -> np.ndarray:
+        """[M, 3] the cloud moved by part poses [P, 4, 4]."""
+        R = part_poses[self.part, :3, :3]
+        t = part_poses[self.part, :3, 3]
+        return (np.einsum("nij,nj->ni", R, self.xyz.astype(np.float64)) + t).astype(np.float32)
+
+
+def scan_scene(scene: Scene, cfg: ScanConfig = ScanConfig(), data: mujoco.MjData | None = None,
+               renderer: RGBDRenderer | None = None) -> Scan:
+    """Scan ``data`` (default: the scene's initial state) with all of the scene's scan cameras.
+    Pass a ``renderer`` (same model and image size) to reuse its GL context across scans."""
+    if cfg.n_points < 1:
+        raise ScanError(f"n_points must be positive, got {cfg.n_points}")
+    data = scene.data if data is None else data
+    own = renderer is None
+    if own:
+        renderer = RGBDRenderer(scene.model, cfg.width, cfg.height)
+    elif (renderer.width, renderer.height) != (cfg.width, cfg.height) or renderer.model is not scene.model:
+        raise ScanError("renderer was made for another model or image size")
+    try:
+        return _scan(scene, cfg, data, renderer)
+    finally:
+        if own:
+            renderer.close()
+
+
+def _scan(scene: Scene, cfg: ScanConfig, data: mujoco.MjData, renderer: RGBDRenderer) -> Scan:
+    t0 = time.perf_counter()
+    cams = [scene.model.camera(n).id for n in scene.camera_names]
+    frames = [renderer.render(data, c) for c in cams]
+    t1 = time.perf_counter()
+
+    cloud = CanonicalCloud.load(scene.asset)
+    poses = scene.part_poses(data)
+    mesh_xyz = cloud.world(poses)
+    top = scene.table_top_z
+    lo = np.array([*(mesh_xyz[:, :2].min(0) - cfg.crop_margin), top - cfg.crop_below])
+    hi = np.array([*(mesh_xyz[:, :2].max(0) + cfg.crop_margin), top + cfg.crop_height])
+    Ks = np.stack([renderer.K(c) for c in cams])
+    w2c = np.stack([invert(cam_to_world(data, c)) for c in cams])
+    xyz, rgb, part = [], [], []
+    for f, K, c in zip(frames, Ks, cams):
+        T = cam_to_world(data, c).astype(np.float32)
+        v, u = np.nonzero(f.depth > 0)
+        p = backproject_pixels(u, v, f.depth[v, u], K) @ T[:3, :3].T + T[:3, 3]
+        inside = np.all((p >= lo) & (p <= hi), axis=1)
+        v, u = v[inside], u[inside]
+        xyz.append(p[inside])
+        rgb.append(f.rgb[v, u])
+        part.append(scene.geom_part[f.geom[v, u]])
+    xyz, rgb, part = np.concatenate(xyz), np.concatenate(rgb), np.concatenate(part).astype(np.int16)
+    affordance = _nearest_affordance(xyz, part, poses, cloud)
+    from_mesh = np.zeros(len(xyz), bool)
+    if cfg.merge_mesh_points:
+        xyz = np.concatenate([xyz, mesh_xyz])
+        rgb = np.concatenate([rgb, cloud.rgb])
+        part = np.concatenate([part, cloud.part.astype(np.int16)])
+        affordance = np.concatenate([affordance, cloud.affordance])
+        from_mesh = np.concatenate([from_mesh, np.ones(len(mesh_xyz), bool)])
+    t2 = time.perf_counter()
+
+    if len(xyz) < cfg.n_points:
+        raise ScanError(f"only {len(xyz)} points inside the crop box, fewer than n_points={cfg.n_points}; "
+                        "use larger images or fewer points")
+    idx = fpsample.bucket_fps_kdline_sampling(xyz, cfg.n_points, h=cfg.fps_bucket_height, start_idx=0)
+    idx = np.asarray(idx, np.int64)
+    t3 = time.perf_counter()
+    return Scan(xyz=np.ascontiguousarray(xyz[idx], np.float32), rgb=rgb[idx], part=part[idx],
+                affordance=affordance[idx], from_mesh=from_mesh[idx], K=Ks, world_to_cam=w2c,
+                camera_names=tuple(scene.camera_names), image_size=(cfg.width, cfg.height),
+                crop=np.stack([lo, hi]), part_poses=poses, joints=scene.object_joints(data),
+                asset=scene.asset["name"], part_names=scene.part_names, seed=scene.cfg.seed,
+                timings={"render": t1 - t0, "fuse": t2 - t1, "sample": t3 - t2, "total": t3 - t0,
+                         "points_before_sampling": int(len(xyz))},
+                frames=frames if cfg.keep_images else None,
+                part_images=[np.where(f.geom >= 0, scene.geom_part[f.geom], -1).astype(np.int16) for f in frames]
+                if cfg.keep_images else None)
+
+
+def _nearest_affordance(xyz: np.ndarray, part: np.ndarray, poses: np.ndarray, cloud: CanonicalCloud) -> np.ndarray:
+    """[N] affordance of each camera point: that of the nearest canonical point of its part."""
+    out = np.zeros(len(xyz), bool)
+    for p in np.unique(part[part >= 0]):
+        sel = np.flatnonzero(part == p)
+        mine = cloud.part == p
+        T = poses[p]
+        local = (xyz[sel].astype(np.float64) - T[:3, 3]) @ T[:3, :3]
+        _, nn = cKDTree(cloud.xyz[mine]).query(local)
+        out[sel] = cloud.affordance[mine][nn]
+    return out
+
+
+def write_rerun(scan: Scan, path: Path) -> None:
+    """Log the cloud (colour and part labels) and, when kept, each camera's images to ``path``."""
+    import rerun as rr
+
+    rec = rr.RecordingStream("vmao_scan", recording_id=f"scan-{scan.asset}-{scan.seed}")
+    try:
+        rec.save(str(path))
+    except Exception as e:  # rerun raises its own error types
+        raise ScanError(f"cannot write {path}: {e}") from None
+    rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    # Part colours directly (rerun 0.23's AnnotationContext / class ids need numpy >= 2).
+    colours = PART_COLOURS[np.where(scan.part >= 0, scan.part % (len(PART_COLOURS) - 1) + 1, 0)]
+    rec.log("world/scan/rgb", rr.Points3D(scan.xyz, colors=scan.rgb, radii=0.002))
+    rec.log("world/scan/parts", rr.Points3D(scan.xyz, colors=colours, radii=0.002))
+    aff = scan.affordance
+    rec.log("world/scan/affordance", rr.Points3D(scan.xyz[aff], colors=(255, 140, 0), radii=0.003))
+    w, h = scan.image_size
+    for i, name in enumerate(scan.camera_names):
+        T = invert(scan.world_to_cam[i])
+        base = f"world/cameras/{name}"
+        rec.log(base, rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
+        rec.log(base, rr.Pinhole(image_from_camera=scan.K[i], resolution=[w, h], camera_xyz=rr.ViewCoordinates.RDF))
+        if scan.frames is not None:
+            f = scan.frames[i]
+            rec.log(f"{base}/rgb", rr.Image(f.rgb))
+            rec.log(f"{base}/depth", rr.DepthImage(f.depth, meter=1.0))
+            pim = scan.part_images[i]
+            rec.log(f"{base}/parts", rr.Image(PART_COLOURS[np.where(pim >= 0, pim % (len(PART_COLOURS) - 1) + 1, 0)]))
+    rec.flush(blocking=True)
+    rec.disconnect()
+
+
+def check_writable(path: Path) -> None:
+    """Raise :class:`ScanError` unless a file can be created at ``path`` (its folder exists and is writable)."""
+    parent = Path(path).parent
+    if not parent.is_dir():
+        raise ScanError(f"cannot write {path}: folder {parent} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise ScanError(f"cannot write {path}: folder {parent} is not writable")

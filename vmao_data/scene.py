@@ -1,0 +1,516 @@
+"""Scene stage: N robosuite arms at a table, one built asset at a random pose, and a goal ghost.
+
+``build_scene(SceneConfig) -> Scene``. Everything is drawn from ``cfg.seed``: the same seed gives the
+same MJCF bytes (``Scene.xml``) and the same initial state (``Scene.data.qpos``).
+
+Layout (world frame, metres; ``L, W = cfg.table_size``, ``H = cfg.table_height``; values for the
+defaults L = W = 0.8, H = 0.8, arm_spacing = 0.5):
+
+- table: a box geom (not a plane: MuJoCo plane-vs-mesh gives 3 contacts and thin objects rock),
+  centred at x = y = 0, top at z = H, from robosuite's ``TableArena`` (floor, walls, lights);
+- arms 0 and 1 ("two robots facing a table in parallel", paper 4.1): side by side behind the
+  table's -x edge, base at ``(-(L/2 + 0.16), -/+ arm_spacing/2)`` = (-0.56, -0.25) and (-0.56, +0.25),
+  both facing +x (robosuite's TwoArm "parallel" layout);
+- arm 2 (three-part object, appendix): on the other side, base at ``(+(L/2 + 0.16), 0)`` =
+  (+0.56, 0), facing -x;
+- the arm bases sit on robosuite's mount at z = 0.912 (``Arm.base_pos`` holds the exact value);
+- the object: uniform xy in ``±cfg.place_half_extent`` about the table centre, uniform yaw, random
+  joint values inside their ranges, its root part resting on the table top;
+- the goal: a small random rigid motion of the object on the table plus new joint values, drawn as
+  a translucent green copy of the visual meshes (static world bodies ``goal/LINK``, geom group 2,
+  no collisions);
+- ``cfg.n_cameras`` fixed scan cameras ``scan0..`` on a circle around the object, looking at it.
+
+Arm joints are driven by robosuite's torque motors (``robotI_torq_*``; Operational Space Control
+is the controller's job); grippers keep robosuite's position actuators. Arms start at robosuite's
+``init_qpos`` (gripper above the table, away from the object). Geom groups: 0 robot/table
+collision, 1 visuals, 2 goal ghost (and robosuite's eef-target markers), 3 object collision.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from vmao_data.assets import load_asset
+from vmao_data.errors import VmaoError
+from vmao_data.rendering import invert
+
+ROBOTS = {"sawyer": "Sawyer", "panda": "Panda"}
+BASE_X_OFFSET = 0.16  # robosuite: base at -(0.16 + table_length / 2) for the "table" arena
+
+
+class SceneError(VmaoError):
+    """A scene that cannot be built from the given configuration."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneConfig:
+    """What to build. Lengths in metres, angles in radians (``camera_fovy`` in degrees)."""
+
+    asset: str = "pliers_a"
+    assets_dir: Path = Path("out/assets")
+    robot: str = "sawyer"  # sawyer | panda
+    n_arms: int = 2  # 2, or 3 for the three-part object
+    seed: int = 0
+    table_size: tuple[float, float] = (0.8, 0.8)  # x (towards the arms), y
+    table_height: float = 0.8  # z of the table top
+    table_thickness: float = 0.05
+    table_friction: float = 1.0
+    arm_spacing: float = 0.5  # y distance between the two parallel arms
+    place_half_extent: tuple[float, float] = (0.08, 0.08)  # object xy: table centre ± this
+    goal_shift: float = 0.06  # goal: xy translation up to this (each axis)
+    goal_yaw: float = 0.5  # goal: yaw change up to this
+    joint_margin: float = 0.05  # joint values keep this fraction of the range away from the limits
+    n_cameras: int = 4
+    camera_radius: float = 0.6  # horizontal distance of the scan cameras from the object
+    camera_height: float = 0.45  # scan cameras above the table top
+    camera_fovy: float = 45.0
+    ghost_rgba: tuple[float, float, float, float] = (0.2, 0.85, 0.3, 0.3)
+
+
+@dataclasses.dataclass(frozen=True)
+class Arm:
+    """One robot arm with its gripper: names and ids in ``Scene.model``."""
+
+    index: int
+    robot: str  # sawyer | panda
+    gripper: str  # robosuite gripper class, e.g. RethinkGripper
+    prefix: str  # robosuite naming prefix, e.g. "robot0_"
+    base_body: str
+    base_pos: np.ndarray  # [3] world position of the arm base
+    base_yaw: float  # heading of the arm (0: facing +x)
+    joint_names: tuple[str, ...]  # arm joints, base to wrist
+    joint_ids: np.ndarray  # [7]
+    qpos_adr: np.ndarray  # [7] into data.qpos
+    dof_adr: np.ndarray  # [7] into data.qvel / qfrc / the Jacobian columns
+    actuator_names: tuple[str, ...]  # torque motors, one per arm joint
+    actuator_ids: np.ndarray  # [7] into data.ctrl
+    init_qpos: np.ndarray  # [7] robosuite's neutral pose
+    eef_site: str  # gripper's grip site (between the fingertips)
+    eef_site_id: int
+    gripper_joint_names: tuple[str, ...]
+    gripper_qpos_adr: np.ndarray  # [G]
+    gripper_dof_adr: np.ndarray  # [G]
+    gripper_actuator_names: tuple[str, ...]
+    gripper_actuator_ids: np.ndarray  # [G] position actuators (robosuite's)
+    gripper_init_qpos: np.ndarray  # [G]
+    finger_geoms: dict[str, tuple[str, ...]]  # {"left": names, "right": names} robosuite's finger geoms
+    finger_geom_ids: dict[str, np.ndarray]  # same, as geom ids
+
+
+@dataclasses.dataclass(frozen=True)
+class ObjectConfiguration:
+    """A configuration of the articulated object: where each part is and the joint values."""
+
+    qpos: np.ndarray  # [7 + J] the object's qpos: root free joint (x y z qw qx qy qz), then joints
+    part_poses: np.ndarray  # [P, 4, 4] world pose of each part body, asset part order
+    joints: np.ndarray  # [J] joint values, asset joint order
+    object_pose: np.ndarray  # [4, 4] object frame (asset.json's frame) in the world: yaw + table height
+
+
+class ObjectKinematics:
+    """The asset alone (free root, no table or arms): forward kinematics and resting height."""
+
+    def __init__(self, spec: mujoco.MjSpec, info: dict):
+        self.model = spec.compile()
+        self.data = mujoco.MjData(self.model)
+        name = info["name"]
+        m = self.model
+        self.part_body = np.array([m.body(p["body"]).id for p in info["parts"]])
+        self.free_adr = int(m.jnt_qposadr[m.joint(f"{name}/free").id])
+        self.joint_adr = np.array([m.jnt_qposadr[m.joint(j["mjcf"]).id] for j in info["joints"]], int)
+        root = m.body(f"{name}/{info['root']}").id
+        # The root body's pose in the object frame at home (its body pos/quat in the asset MJCF).
+        self.root_home = _pose(m.body_pos[root], m.body_quat[root])
+        collision = [g for g in range(m.ngeom) if m.geom_contype[g] or m.geom_conaffinity[g]]
+        self.collision = [(g, m.geom_bodyid[g], _mesh_vertices(m, g)) for g in collision]
+        self.root_body = root
+
+    @classmethod
+    def from_asset(cls, info: dict) -> "ObjectKinematics":
+        """From ``asset.json`` (as returned by ``load_asset``)."""
+        return cls(_object_spec(info), info)
+
+    def part_poses(self, root_pose: np.ndarray, joints: np.ndarray) -> np.ndarray:
+        """[P, 4, 4] world part poses for a root-part world pose [4, 4] and joint values [J]."""
+        self.forward(root_pose @ invert(self.root_home), joints)
+        return np.stack([_pose(self.data.xpos[b], self.data.xquat[b]) for b in self.part_body])
+
+    def forward(self, object_pose: np.ndarray, joints: np.ndarray) -> None:
+        """Kinematics for the object frame's world pose [4, 4] and joint values [J]."""
+        root = object_pose @ self.root_home
+        self.data.qpos[self.free_adr:self.free_adr + 3] = root[:3, 3]
+        self.data.qpos[self.free_adr + 3:self.free_adr + 7] = _quat(root[:3, :3])
+        self.data.qpos[self.joint_adr] = joints
+        mujoco.mj_kinematics(self.model, self.data)
+
+    def lowest(self) -> tuple[float, float]:
+        """(lowest z of all collision hulls, lowest z of the root part's hulls) after ``forward``."""
+        low_all, low_root = np.inf, np.inf
+        for g, body, v in self.collision:
+            z = float((v @ self.data.geom_xmat[g].reshape(3, 3).T + self.data.geom_xpos[g])[:, 2].min())
+            low_all = min(low_all, z)
+            if body == self.root_body:
+                low_root = min(low_root, z)
+        return low_all, low_root
+
+    def from_qpos(self, qpos: np.ndarray) -> ObjectConfiguration:
+        """The configuration of an object qpos [7 + J] (root free joint, then joints)."""
+        q = np.asarray(qpos, float).copy()
+        self.data.qpos[self.free_adr:self.free_adr + 7] = q[:7]
+        self.data.qpos[self.joint_adr] = q[7:]
+        mujoco.mj_kinematics(self.model, self.data)  # normalises the quaternion internally
+        poses = np.stack([_pose(self.data.xpos[b], self.data.xquat[b]) for b in self.part_body])
+        root = _pose(self.data.xpos[self.root_body], self.data.xquat[self.root_body])
+        return ObjectConfiguration(q, poses, q[7:].copy(), root @ invert(self.root_home))
+
+    def configuration(self, object_pose: np.ndarray, joints: np.ndarray) -> ObjectConfiguration:
+        self.forward(object_pose, joints)
+        poses = np.stack([_pose(self.data.xpos[b], self.data.xquat[b]) for b in self.part_body])
+        qpos = np.concatenate([self.data.qpos[self.free_adr:self.free_adr + 7], self.data.qpos[self.joint_adr]])
+        return ObjectConfiguration(qpos.copy(), poses, np.asarray(joints, float).copy(), object_pose.copy())
+
+
+@dataclasses.dataclass
+class Scene:
+    """A compiled multi-arm scene. ``data`` is at the initial state; ``reset()`` gives a fresh copy."""
+
+    cfg: SceneConfig
+    model: mujoco.MjModel
+    data: mujoco.MjData
+    xml: str  # the whole scene as MJCF (``spec.to_xml()``); its keyframe "initial" is the initial state
+    asset: dict  # asset.json (with "dir")
+    arms: tuple[Arm, ...]
+    part_names: tuple[str, ...]  # asset part order
+    part_body_ids: np.ndarray  # [P]
+    object_joint_names: tuple[str, ...]  # MJCF names of the object joints, asset joint order
+    object_qpos_adr: np.ndarray  # [7 + J] the root free joint's 7 entries, then one per joint
+    object_dof_adr: np.ndarray  # [6 + J]
+    geom_part: np.ndarray  # [ngeom] part index of each object geom, -1 elsewhere
+    table_geom_id: int
+    table_top_z: float
+    camera_names: tuple[str, ...]  # the scan cameras
+    ghost_body_ids: np.ndarray  # [P] static goal bodies
+    initial: ObjectConfiguration
+    goal: ObjectConfiguration
+    _kin: ObjectKinematics = dataclasses.field(repr=False)
+
+    def reset(self) -> mujoco.MjData:
+        """A fresh MjData at the initial state (keyframe "initial"), forward kinematics done."""
+        d = mujoco.MjData(self.model)
+        mujoco.mj_resetDataKeyframe(self.model, d, 0)
+        mujoco.mj_forward(self.model, d)
+        return d
+
+    def part_poses(self, data: mujoco.MjData) -> np.ndarray:
+        """[P, 4, 4] world poses of the object parts in ``data`` (after kinematics)."""
+        return np.stack([_pose(data.xpos[b], data.xquat[b]) for b in self.part_body_ids])
+
+    def object_joints(self, data: mujoco.MjData) -> np.ndarray:
+        """[J] object joint values in ``data``."""
+        return data.qpos[self.object_qpos_adr[7:]].copy()
+
+    def set_object(self, data: mujoco.MjData, config: ObjectConfiguration) -> None:
+        """Put the object in ``config`` (zero velocity) and run forward kinematics."""
+        data.qpos[self.object_qpos_adr] = config.qpos
+        data.qvel[self.object_dof_adr] = 0.0
+        mujoco.mj_forward(self.model, data)
+
+    def sample_configuration(self, rng: np.random.Generator, around: ObjectConfiguration | None = None
+                             ) -> ObjectConfiguration:
+        """A random configuration resting on the table: uniform in the placement region, or, with
+        ``around``, a small rigid motion of it (goal-style). Joint values are new either way."""
+        return _sample(self.cfg, self.asset, self._kin, self.table_top_z, rng, around)
+
+    def hold_arms(self, data: mujoco.MjData, kp: float = 200.0, kd: float = 20.0) -> None:
+        """Set ``data.ctrl``: arm torques that keep each arm at its ``init_qpos`` (PD plus gravity and
+        Coriolis compensation, clipped to the motor range), grippers at their initial opening."""
+        for arm in self.arms:
+            q = data.qpos[arm.qpos_adr]
+            qd = data.qvel[arm.dof_adr]
+            tau = kp * (arm.init_qpos - q) - kd * qd + data.qfrc_bias[arm.dof_adr]
+            lo, hi = self.model.actuator_ctrlrange[arm.actuator_ids].T
+            data.ctrl[arm.actuator_ids] = np.clip(tau, lo, hi)
+            data.ctrl[arm.gripper_actuator_ids] = self.model.key_ctrl[0][arm.gripper_actuator_ids]
+
+    def settle(self, data: mujoco.MjData, seconds: float = 0.5) -> mujoco.MjData:
+        """Step ``data`` for ``seconds`` with the arms held still; returns ``data``."""
+        for _ in range(int(round(seconds / self.model.opt.timestep))):
+            self.hold_arms(data)
+            mujoco.mj_step(self.model, data)
+        return data
+
+
+def build_scene(cfg: SceneConfig) -> Scene:
+    """Compose the arms, table, object, goal ghost and scan cameras; place everything from the seed."""
+    if cfg.robot not in ROBOTS:
+        raise SceneError(f"unknown robot {cfg.robot!r}; known: {', '.join(ROBOTS)}")
+    if cfg.n_arms not in (2, 3):
+        raise SceneError(f"n_arms must be 2 or 3, got {cfg.n_arms}")
+    if cfg.n_cameras < 1:
+        raise SceneError(f"n_cameras must be at least 1, got {cfg.n_cameras}")
+    info = load_asset(cfg.assets_dir, cfg.asset)
+    name = info["name"]
+    rng = np.random.default_rng(cfg.seed)
+
+    obj_spec = _object_spec(info)
+    kin = ObjectKinematics(obj_spec.copy(), info)
+    top = cfg.table_height
+    initial = _sample(cfg, info, kin, top, rng, None)
+    goal = _sample(cfg, info, kin, top, rng, initial)
+
+    robots, task_xml = _robosuite_xml(cfg)
+    spec = mujoco.MjSpec.from_string(task_xml)
+    spec.modelname = f"vmao_{name}_{cfg.robot}x{cfg.n_arms}"
+    spec.option.cone = mujoco.mjtCone.mjCONE_PYRAMIDAL  # paper 4.1 (robosuite's base.xml says elliptic)
+    spec.visual.global_.offwidth = 1920
+    spec.visual.global_.offheight = 1440
+    spec.attach(obj_spec, prefix="", frame=spec.worldbody.add_frame())
+
+    # Goal ghost: the visual geoms of each part, translucent, in static world bodies.
+    for p, T in zip(info["parts"], goal.part_poses):
+        body = spec.worldbody.add_body(name=f"goal/{p['name']}", pos=T[:3, 3], quat=_quat(T[:3, :3]))
+        for g in _visual_geoms(obj_spec, p["body"]):
+            body.add_geom(name=f"goal/{g.name}", type=mujoco.mjtGeom.mjGEOM_MESH, meshname=g.meshname,
+                          pos=g.pos, quat=g.quat, rgba=list(cfg.ghost_rgba), contype=0, conaffinity=0,
+                          group=2, density=0.0)
+
+    # Scan cameras on a circle around the object, looking at its centre.
+    target = _bbox_centre(kin, initial)
+    cam_names = []
+    for k in range(cfg.n_cameras):
+        az = math.pi / 4 + 2 * math.pi * k / cfg.n_cameras
+        eye = np.array([target[0] + cfg.camera_radius * math.cos(az), target[1] + cfg.camera_radius * math.sin(az),
+                        top + cfg.camera_height])
+        spec.worldbody.add_camera(name=f"scan{k}", pos=eye, quat=look_at_quat(eye, target), fovy=cfg.camera_fovy)
+        cam_names.append(f"scan{k}")
+
+    model = spec.compile()
+    _exclude_base_contacts(spec, model)
+    model = spec.compile()
+    arms = tuple(_arm(model, i, cfg, r, g) for i, (r, g) in enumerate(robots))
+    obj_adr, _ = _object_addresses(model, info)
+    qpos = model.qpos0.copy()
+    ctrl = np.zeros(model.nu)
+    for arm in arms:
+        qpos[arm.qpos_adr] = arm.init_qpos
+        qpos[arm.gripper_qpos_adr] = arm.gripper_init_qpos
+        for a in arm.gripper_actuator_ids:  # position actuators: target = the joint's initial value
+            ctrl[a] = qpos[model.jnt_qposadr[model.actuator_trnid[a, 0]]]
+    qpos[obj_adr] = initial.qpos
+    spec.add_key(name="initial", qpos=qpos, ctrl=ctrl, mpos=model.body_pos[model.body_mocapid >= 0].ravel(),
+                 mquat=model.body_quat[model.body_mocapid >= 0].ravel())
+    spec.compile()
+    xml = spec.to_xml()
+    # The model is the XML's: reloading Scene.xml gives exactly this model and initial state (the XML
+    # writer keeps 6 significant digits, so the spec's own compile differs by ~1e-7).
+    model = mujoco.MjModel.from_xml_string(xml)
+    arms = tuple(_arm(model, i, cfg, r, g) for i, (r, g) in enumerate(robots))  # ids of the final model
+    obj_adr, obj_dof = _object_addresses(model, info)
+    initial = kin.from_qpos(model.key_qpos[0][obj_adr])
+    goal = kin.from_qpos(np.array([float(f"{v:.6g}") for v in goal.qpos]))
+
+    part_ids = np.array([model.body(p["body"]).id for p in info["parts"]])
+    geom_part = np.full(model.ngeom, -1, np.int16)
+    for i, b in enumerate(part_ids):
+        geom_part[model.geom_bodyid == b] = i
+    scene = Scene(cfg=cfg, model=model, data=mujoco.MjData(model), xml=xml, asset=info, arms=arms,
+                  part_names=tuple(p["name"] for p in info["parts"]), part_body_ids=part_ids,
+                  object_joint_names=tuple(j["mjcf"] for j in info["joints"]), object_qpos_adr=obj_adr,
+                  object_dof_adr=obj_dof, geom_part=geom_part, table_geom_id=model.geom("table_collision").id,
+                  table_top_z=top, camera_names=tuple(cam_names),
+                  ghost_body_ids=np.array([model.body(f"goal/{p['name']}").id for p in info["parts"]]),
+                  initial=initial, goal=goal, _kin=kin)
+    scene.data = scene.reset()
+    return scene
+
+
+# ----------------------------------------------------------------------------------------------
+# composition
+
+
+def _exclude_base_contacts(spec: mujoco.MjSpec, model: mujoco.MjModel) -> None:
+    """Exclude contacts between each arm's first moving link and the static body it is mounted on.
+
+    MuJoCo filters parent-child contacts only when the parent moves; a mount welded to the world
+    does not, so Sawyer's link ``right_l0`` rests on ``right_arm_base_link`` with friction that
+    holds joint 0 against the full motor torque.
+    """
+    for b in range(1, model.nbody):
+        parent = model.body_parentid[b]
+        if model.body_weldid[b] == b and parent > 0 and model.body_weldid[parent] == 0:
+            spec.add_exclude(bodyname1=model.body(parent).name, bodyname2=model.body(b).name)
+
+
+def _robosuite_xml(cfg: SceneConfig) -> tuple[list, str]:
+    """robosuite robots (with mount and default gripper) in the paper's layout, table arena, as MJCF."""
+    import robosuite.models.robots as rs_robots
+    from robosuite.models.arenas import TableArena
+    from robosuite.models.bases import robot_base_factory
+    from robosuite.models.grippers import gripper_factory
+    from robosuite.models.tasks import ManipulationTask
+
+    L, W = cfg.table_size
+    x0 = L / 2 + BASE_X_OFFSET
+    bases = [(-x0, -cfg.arm_spacing / 2, 0.0), (-x0, cfg.arm_spacing / 2, 0.0), (x0, 0.0, math.pi)]  # x, y, yaw
+    robots = []
+    for i in range(cfg.n_arms):
+        robot = getattr(rs_robots, ROBOTS[cfg.robot])(idn=i)
+        robot.add_base(robot_base_factory(robot.default_base, idn=i))
+        gripper = gripper_factory(robot.default_gripper["right"], idn=i)
+        robot.add_gripper(gripper)
+        x, y, yaw = bases[i]
+        robot.set_base_xpos(np.array([x, y, 0.0]))
+        if yaw:
+            robot.set_base_ori(np.array([0.0, 0.0, yaw]))
+        robots.append((robot, gripper))
+    arena = TableArena(table_full_size=(L, W, cfg.table_thickness), table_offset=(0, 0, cfg.table_height),
+                       table_friction=(cfg.table_friction, 0.005, 0.0001))
+    arena.set_origin([0, 0, 0])
+    task = ManipulationTask(mujoco_arena=arena, mujoco_robots=[r for r, _ in robots])
+    return robots, task.get_xml()
+
+
+def _object_spec(info: dict) -> mujoco.MjSpec:
+    """The asset's MJCF as a spec: keyframes deleted, mesh paths absolute, its main default named."""
+    folder = Path(info["dir"])
+    spec = mujoco.MjSpec.from_file(str(folder / info["mjcf"]))
+    for k in list(spec.keys):
+        spec.delete(k)
+    for mesh in spec.meshes:
+        mesh.file = str((folder / spec.meshdir / mesh.file).resolve())
+    spec.meshdir = ""
+    spec.default.name = f"{info['name']}/main"  # an unnamed nested default would not reload from to_xml()
+    return spec
+
+
+def _object_addresses(model: mujoco.MjModel, info: dict) -> tuple[np.ndarray, np.ndarray]:
+    """([7 + J] qpos addresses, [6 + J] dof addresses) of the object: root free joint, then joints."""
+    free = model.joint(f"{info['name']}/free").id
+    joints = [model.joint(j["mjcf"]).id for j in info["joints"]]
+    qpos = np.concatenate([model.jnt_qposadr[free] + np.arange(7), model.jnt_qposadr[joints]]).astype(int)
+    dof = np.concatenate([model.jnt_dofadr[free] + np.arange(6), model.jnt_dofadr[joints]]).astype(int)
+    return qpos, dof
+
+
+def _visual_geoms(spec: mujoco.MjSpec, body: str) -> list:
+    return [g for g in spec.body(body).geoms if g.contype == 0 and g.conaffinity == 0 and g.meshname]
+
+
+def _arm(model: mujoco.MjModel, i: int, cfg: SceneConfig, robot, gripper) -> Arm:
+    jid = np.array([model.joint(n).id for n in robot.joints])
+    gj = np.array([model.joint(n).id for n in gripper.joints])
+    fingers = {side: tuple(gripper.important_geoms[f"{side}_finger"]) for side in ("left", "right")}
+    d = mujoco.MjData(model)  # the base is static (fixed mount): its pose does not depend on qpos
+    mujoco.mj_kinematics(model, d)
+    base_pos = d.xpos[model.body(f"{robot.naming_prefix}base").id].copy()
+    return Arm(
+        index=i, robot=cfg.robot, gripper=type(gripper).__name__, prefix=robot.naming_prefix,
+        base_body=f"{robot.naming_prefix}base", base_pos=base_pos, base_yaw=math.pi if i == 2 else 0.0,
+        joint_names=tuple(robot.joints), joint_ids=jid, qpos_adr=model.jnt_qposadr[jid].copy(),
+        dof_adr=model.jnt_dofadr[jid].copy(), actuator_names=tuple(robot.actuators),
+        actuator_ids=np.array([model.actuator(n).id for n in robot.actuators]),
+        init_qpos=np.asarray(robot.init_qpos, float).copy(),
+        eef_site=gripper.important_sites["grip_site"], eef_site_id=model.site(gripper.important_sites["grip_site"]).id,
+        gripper_joint_names=tuple(gripper.joints), gripper_qpos_adr=model.jnt_qposadr[gj].copy(),
+        gripper_dof_adr=model.jnt_dofadr[gj].copy(), gripper_actuator_names=tuple(gripper.actuators),
+        gripper_actuator_ids=np.array([model.actuator(n).id for n in gripper.actuators]),
+        gripper_init_qpos=np.asarray(gripper.init_qpos, float).copy(), finger_geoms=fingers,
+        finger_geom_ids={s: np.array([model.geom(n).id for n in names]) for s, names in fingers.items()})
+
+
+# ----------------------------------------------------------------------------------------------
+# placement
+
+
+def _sample(cfg: SceneConfig, info: dict, kin: ObjectKinematics, top: float, rng: np.random.Generator,
+            around: ObjectConfiguration | None) -> ObjectConfiguration:
+    """Draw (xy, yaw, joints) and lift the object so its lowest collision vertex touches the table top.
+    Joint values are redrawn (up to 100 times) until no other part reaches below the root part, so the
+    root lies flat on the table (a laptop screen folded below the base would tip it)."""
+    hx, hy = cfg.place_half_extent
+    if around is None:
+        x, y = rng.uniform(-hx, hx), rng.uniform(-hy, hy)
+        yaw = rng.uniform(-math.pi, math.pi)
+    else:
+        T0 = around.object_pose
+        x = float(np.clip(T0[0, 3] + rng.uniform(-cfg.goal_shift, cfg.goal_shift), -hx, hx))
+        y = float(np.clip(T0[1, 3] + rng.uniform(-cfg.goal_shift, cfg.goal_shift), -hy, hy))
+        yaw = math.atan2(T0[1, 0], T0[0, 0]) + rng.uniform(-cfg.goal_yaw, cfg.goal_yaw)
+    T = np.eye(4)
+    T[:3, :3] = _rot_z(yaw)
+    T[:2, 3] = x, y
+    lo = np.array([j["range"][0] if j["range"] else -math.pi for j in info["joints"]], float)
+    hi = np.array([j["range"][1] if j["range"] else math.pi for j in info["joints"]], float)
+    margin = cfg.joint_margin * (hi - lo)
+    home = np.array([j["home"] for j in info["joints"]], float)
+    joints = home
+    for _ in range(100):
+        q = rng.uniform(lo + margin, hi - margin)
+        kin.forward(T, q)
+        low_all, low_root = kin.lowest()
+        if low_all >= low_root - 1e-3:
+            joints = q
+            break
+    kin.forward(T, joints)
+    T[2, 3] = top - kin.lowest()[0]
+    return kin.configuration(T, joints)
+
+
+def _bbox_centre(kin: ObjectKinematics, config: ObjectConfiguration) -> np.ndarray:
+    kin.forward(config.object_pose, config.joints)
+    pts = np.concatenate([v @ kin.data.geom_xmat[g].reshape(3, 3).T + kin.data.geom_xpos[g]
+                          for g, _, v in kin.collision])
+    return (pts.min(0) + pts.max(0)) / 2
+
+
+# ----------------------------------------------------------------------------------------------
+# small geometry helpers
+
+
+def _mesh_vertices(model: mujoco.MjModel, g: int) -> np.ndarray:
+    """[V, 3] vertices of a mesh geom in the geom frame (MuJoCo re-centres meshes into it)."""
+    mid = model.geom_dataid[g]
+    if model.geom_type[g] != mujoco.mjtGeom.mjGEOM_MESH or mid < 0:
+        raise SceneError(f"object geom {model.geom(g).name!r} is not a mesh")
+    a, n = model.mesh_vertadr[mid], model.mesh_vertnum[mid]
+    return model.mesh_vert[a:a + n].astype(float)
+
+
+def _rot_z(yaw: float) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _pose(pos, quat) -> np.ndarray:
+    """[4, 4] from a position and a MuJoCo quaternion (w x y z)."""
+    T = np.eye(4)
+    R = np.empty(9)
+    mujoco.mju_quat2Mat(R, np.asarray(quat, float))
+    T[:3, :3] = R.reshape(3, 3)
+    T[:3, 3] = pos
+    return T
+
+
+def _quat(R: np.ndarray) -> np.ndarray:
+    q = np.empty(4)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, float).ravel())
+    return q
+
+
+def look_at_quat(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """MuJoCo camera quaternion (w x y z) for a camera at ``eye`` looking at ``target``, world z up.
+    A MuJoCo camera looks along its -z axis with +y up."""
+    f = np.asarray(target, float) - np.asarray(eye, float)
+    f /= np.linalg.norm(f)
+    right = np.cross(f, [0.0, 0.0, 1.0])
+    if np.linalg.norm(right) < 1e-9:  # looking straight down or up
+        right = np.array([1.0, 0.0, 0.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, f)
+    return _quat(np.stack([right, up, -f], axis=1))
