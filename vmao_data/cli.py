@@ -512,6 +512,7 @@ def execute_cmd(
     order: str = typer.Option("sequential", help="sequential | parallel | sequential-parallel"),
     seed: int = typer.Option(0, help="Scene and episode seed."),
     contacts: str = typer.Option("demo", help="'demo' (the asset's seed demos) or a JSON file."),
+    demo: Optional[int] = typer.Option(None, help="Which seed demo of each part (default: the seed, cyclically)."),
     assets: Path = typer.Option(DEFAULT_ASSETS, help="Built assets folder."),
     rrd: Optional[Path] = typer.Option(None, help="Write the episode to this Rerun .rrd file."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
@@ -524,7 +525,8 @@ def execute_cmd(
     if order not in ORDERS:
         raise VmaoError(f"unknown grasp order {order!r}; one of {', '.join(ORDERS)}")
     cfg = ExecuteConfig(scene=SceneConfig(asset=asset, assets_dir=assets, robot=robot, n_arms=arms, seed=seed),
-                        episode=EpisodeConfig(order=order, seed=seed), contacts=contacts, rrd=rrd)
+                        episode=EpisodeConfig(order=order, seed=seed), contacts=contacts,
+                        demo_choice=seed if demo is None else demo, rrd=rrd)
     with err.status(f"executing {asset} with {arms} x {robot}, {order}, seed {seed}") if err.is_terminal \
             else _nullcontext():
         result = execute(cfg)

@@ -481,6 +481,15 @@ class _Episode:
         lift[2, 3] = self.cfg.lift_height if root in held_parts else 0.0
         waypoints = [root_now, lift @ root_now, lift @ root_goal, root_goal]
         legs = [(waypoints[i], waypoints[i + 1]) for i in range(3)]
+        # The goal must be reachable with the grasps held: IK for every gripper's final target.
+        G_final = part_transforms(names[root], root_now, root_goal, axes, deltas)
+        for k, part in self.held.items():
+            final = G_final.get(names[part], G_final[names[root]]) @ grip_now[k]
+            self.scratch.qpos[:] = d.qpos
+            if solve_ik(m, self.scratch, self.arms[k], final, d.qpos[self.arms[k].qpos].copy(), self.rng,
+                        restarts=self.cfg.ik_restarts, pos_tol=5e-3, rot_tol=5e-2) is None:
+                raise EpisodeFailure("ik_failed", f"arm{k}: the goal of part {names[part]} is out of reach "
+                                     "with its grasp")
         dt = m.opt.timestep * self.cfg.control_every
         for leg, (A, B) in enumerate(legs):
             dist = np.linalg.norm(B[:3, 3] - A[:3, 3])
