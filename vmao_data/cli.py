@@ -427,6 +427,80 @@ def train_cmd(
                           f"checkpoint {r.checkpoint}")
 
 
+@app.command("evaluate")
+@cli_errors
+def evaluate_cmd(
+    checkpoint: Path = typer.Option(..., help="Checkpoint file or run folder (its last checkpoint)."),
+    asset: str = typer.Option(..., help="Built asset name."),
+    robot: str = typer.Option("sawyer", help="sawyer | panda"),
+    arms: int = typer.Option(2, help="Number of arms (one per part)."),
+    order: str = typer.Option("sequential", help="sequential | parallel | sequential-parallel"),
+    runs: int = typer.Option(50, help="Seeded runs."),
+    seed: int = typer.Option(1000, help="Base seed of the runs."),
+    attempts: int = typer.Option(5, help="Contact samples per run when a grasp cannot be planned."),
+    estimator: str = typer.Option("icp", help="Part pose estimator: icp | oracle."),
+    workers: int = typer.Option(1, help="Worker processes."),
+    scan_points: int = typer.Option(2048, help="Scan points (as the model was trained)."),
+    out: Path = typer.Option(Path("out/evaluation"), help="Output folder; cells accumulate into one table."),
+    assets: Path = typer.Option(DEFAULT_ASSETS, help="Built assets folder."),
+    as_json: bool = typer.Option(False, "--json"),
+):
+    """Closed-loop evaluation (scan, pose estimate, sample, plan, execute) in the paper's Table 1 layout."""
+    import dataclasses
+
+    from vmao_data.episode import ORDERS
+    from vmao_data.evaluate import EvaluateConfig, evaluate
+
+    if order not in ORDERS:
+        raise VmaoError(f"unknown grasp order {order!r}; one of {', '.join(ORDERS)}")
+    r = evaluate(EvaluateConfig(checkpoint=checkpoint, asset=asset, out=out, assets_dir=assets, robot=robot,
+                                arms=arms, order=order, runs=runs, seed=seed, attempts=attempts,
+                                estimator=estimator, workers=workers, scan_points=scan_points))
+    d = {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(r).items()}
+    emit(d, as_json, f"{r.cell}: {r.successes}/{r.runs} = {100 * r.rate:.1f} % "
+         f"[{100 * r.interval[0]:.1f}, {100 * r.interval[1]:.1f}]; table: {r.table_md}")
+
+
+@app.command("view")
+@cli_errors
+def view_cmd(
+    dataset: Optional[str] = typer.Option(None, "--dataset", metavar="PATH[@TAG]",
+                                          help="Dataset version holding the episode."),
+    episode: Optional[int] = typer.Option(None, "--episode", help="Episode id in --dataset."),
+    evaluation: Optional[Path] = typer.Option(None, "--evaluation", metavar="DIR",
+                                              help="Evaluation folder (reads DIR/episodes/run_XXXX.json)."),
+    run: Optional[int] = typer.Option(None, "--run", help="Run index in --evaluation."),
+    checkpoint: Optional[Path] = typer.Option(None, help="Model checkpoint (.pt or run folder): log its "
+                                              "per-finger contact probability on the scan."),
+    save: Optional[Path] = typer.Option(None, "--save", metavar="FILE.rrd",
+                                        help="Write a Rerun recording (default: spawn the Rerun viewer)."),
+    assets: Optional[Path] = typer.Option(None, help="Built assets folder (default: the run file's, else "
+                                          f"{DEFAULT_ASSETS})."),
+    record_every: int = typer.Option(5, help="Control periods between logged trajectory samples."),
+    no_replay: bool = typer.Option(False, "--no-replay", help="Do not run the episode again (no trajectory, "
+                                   "no replay check)."),
+    samples: int = typer.Option(8, help="Contact tuples sampled from --checkpoint's model (0: none)."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+):
+    """Log one episode (scan, contacts, probability map, replayed trajectories, cameras, goal, outcome) to Rerun."""
+    from vmao_data.view import ViewConfig, view
+
+    _dataset_logs()
+    cfg = ViewConfig(dataset=dataset, episode=episode, evaluation=evaluation, run=run, checkpoint=checkpoint,
+                     save=save, assets_dir=assets, record_every=record_every, replay=not no_replay, samples=samples)
+    with err.status("replaying the episode") if err.is_terminal and not no_replay else _nullcontext():
+        r = view(cfg)
+    out = r.to_dict()
+    if r.cause_matches is False:
+        err.print(f"warning: the replay differs from the stored episode: stored {r.stored['cause']}, replayed "
+                  f"{r.replayed['cause']}", highlight=False)
+    where = (f"episode {r.episode['episode_id']} of {r.episode['dataset']}@{r.episode['ref']}" if r.source == "dataset"
+             else f"run {r.episode['run']} of {r.episode['evaluation']}")
+    replay = "not replayed" if r.replayed is None else \
+        f"replayed {r.replayed['cause']} ({'matches' if r.cause_matches else 'DIFFERS'})"
+    emit(out, as_json, f"{where}: stored {r.stored['cause']}, {replay} -> {r.rrd or 'Rerun viewer'}")
+
+
 @app.command("run")
 @cli_errors
 def run_cmd(

@@ -1,0 +1,93 @@
+"""Closed-loop evaluation: every table number comes from executed, recorded episodes."""
+
+import json
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from scipy.spatial.transform import Rotation
+from typer.testing import CliRunner
+
+from vmao_data.cli import app
+from vmao_data.dataset import DatasetConfig, EpisodeRecord, create_dataset
+from vmao_data.episode import demo_contacts
+from vmao_data.evaluate import EvaluateConfig, evaluate, wilson_interval
+from vmao_data.explore import trial_seed
+from vmao_data.scan import ScanConfig, scan_scene
+from vmao_data.scene import SceneConfig, build_scene
+from vmao_model.cvae import ModelConfig
+from vmao_model.train import TrainConfig, train
+
+TINY = ModelConfig(npoints=(64, 16, 4), sa_radius=(0.1, 0.25, 0.6), sa_nsample=(16, 16, 8),
+                   sa_mlps=((16, 32), (32, 64), (64, 64)), up_radius=(0.6, 0.25, 0.1), up_nsample=(4, 8, 8),
+                   up_mlps=((64,), (64,), (32,)), up_post_mlps=((64,), (64,), (32,)), head_mlp=(32,),
+                   posterior_mlp=(32,), latent_dim=4)
+N = 256
+
+
+def pose7(T):
+    return np.concatenate([T[:3, 3], Rotation.from_matrix(T[:3, :3]).as_quat(scalar_first=True)])
+
+
+@pytest.fixture(scope="module")
+def checkpoint(catalog_assets, tmp_path_factory):
+    """A tiny model trained on real scans labelled with the seed demos (Algorithm 1's T <- D)."""
+    root = tmp_path_factory.mktemp("eval")
+    ds = create_dataset(str(root / "demos"), DatasetConfig(asset="pliers_b", robot="sawyer", arms=2, parts=2,
+                                                           joints=1, scan_points=N))
+    records = []
+    for i in range(4):
+        scene = build_scene(SceneConfig(asset="pliers_b", assets_dir=catalog_assets, seed=trial_seed(7, i)))
+        scan = scan_scene(scene, ScanConfig(width=160, height=120, n_points=N))
+        contacts = demo_contacts(scene, i)
+        init = scene.initial.part_poses
+        world = np.array([c.world(init[c.part]) for c in contacts], np.float32)
+        index = np.array([[np.argmin(np.linalg.norm(scan.xyz - p, axis=1)) for p in arm] for arm in world], np.int32)
+        poses = np.stack([pose7(T) for T in init])
+        records.append(EpisodeRecord(
+            episode_id=i, seed=trial_seed(7, i), scan_xyz=scan.xyz, scan_rgb=scan.rgb, scan_part=scan.part,
+            contact_points=world, contact_index=index, contact_part=np.array([c.part for c in contacts], np.int16),
+            success=True, cause="success", initial_part_poses=poses, goal_part_poses=poses, final_part_poses=poses,
+            initial_joints=scene.initial.joints, goal_joints=scene.initial.joints, final_joints=scene.initial.joints,
+            part_errors=np.zeros((2, 2))))
+    ds.append(records)
+    ds.tag("v1")
+    result = train(TrainConfig(dataset=str(root / "demos") + "@v1", out=root / "run", model="cvae", steps=10,
+                               batch=2, model_config=TINY, rerun=False, val_fraction=0.25))
+    return result.checkpoint
+
+
+def test_wilson_interval():
+    lo, hi = wilson_interval(45, 50)
+    assert lo == pytest.approx(0.7864, abs=1e-3) and hi == pytest.approx(0.9565, abs=1e-3)
+    assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(10, 10)[1] == pytest.approx(1.0)
+
+
+def test_table_counts_match_recorded_outcomes(catalog_assets, checkpoint, tmp_path):
+    out = tmp_path / "evaluation"
+    r = evaluate(EvaluateConfig(checkpoint=checkpoint, asset="pliers_b", out=out, assets_dir=catalog_assets,
+                                runs=2, attempts=2, estimator="oracle", scan_points=N, scan_width=160,
+                                scan_height=120))
+    rows = pq.read_table(r.cell_parquet).to_pylist()
+    episodes = sorted((out / "episodes" / r.cell).glob("run_*.json"))
+    assert len(rows) == len(episodes) == 2
+    recorded = [json.loads(p.read_text())["outcome"] for p in episodes]
+    assert [row["cause"] for row in rows] == [e["cause"] for e in recorded]
+    assert r.successes == sum(e["success"] for e in recorded) == sum(row["success"] for row in rows)
+    assert sum(r.causes.values()) == 2
+    table = (out / "table.md").read_text()
+    assert "| sawyer | V-MAO | sequential |" in table
+    assert f"{100 * r.successes / 2:.1f} [" in table and "(n=2)" in table
+    first = json.loads(episodes[0].read_text())
+    assert len(first["contacts"]) == 2 and first["attempts"] >= 1
+    probs = np.load(out / "episodes" / r.cell / first["probability"])["probability"]
+    assert probs.shape == (N, 2) and ((0 <= probs) & (probs <= 1)).all()
+
+
+def test_evaluate_cli_bad_input(catalog_assets, checkpoint, tmp_path):
+    res = CliRunner().invoke(app, ["evaluate", "--checkpoint", str(checkpoint), "--asset", "pliers_b", "--runs", "0",
+                                   "--out", str(tmp_path / "e"), "--assets", str(catalog_assets)])
+    assert res.exit_code == 2 and "--runs must be at least 1" in res.output
+    res = CliRunner().invoke(app, ["evaluate", "--checkpoint", str(tmp_path / "nope.pt"), "--asset", "pliers_b",
+                                   "--out", str(tmp_path / "e"), "--assets", str(catalog_assets)])
+    assert res.exit_code == 2 and "nope.pt" in res.output

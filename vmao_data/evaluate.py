@@ -1,0 +1,231 @@
+"""Evaluation stage: closed-loop success rates in the layout of the paper's Table 1.
+
+``evaluate(EvaluateConfig) -> EvaluateResult``. For each seeded run r: build the scene (seed from
+``(seed, r)``), scan it, estimate the part poses from the scan (ICP, or the oracle), sample contact
+tuples for each part from the model (inside that part's affordance region of the scan), convert
+them into the part frames with the *estimated* poses, and execute; a run whose grasp cannot be
+planned (IK failed or no path) samples again, up to ``attempts``. Every number in the table comes
+from executed episodes.
+
+Outputs under ``out/`` (cells accumulate, so several evaluations fill one table):
+- ``cells/ROBOT__METHOD__ORDER__ASSET.parquet``  one row per run (seed, success, cause, attempts, ...)
+- ``episodes/ROBOT__METHOD__ORDER__ASSET/run_XXXX.json``  per run: asset, robot, arms, order, seed,
+  contacts (part frame), outcome; ``run_XXXX.npz``: the scan and the model's probabilities
+- ``table.md``, ``table.csv``  success rate with its 95 % Wilson interval per (robot, method, order)
+  x object, from every cell present
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.csv as pacsv
+import pyarrow.parquet as pq
+
+from vmao_data.errors import VmaoError
+from vmao_data.manifest import code_version, save_npz
+
+METHODS = {"cvae": "V-MAO", "top1": "Top-1 Point"}
+
+
+@dataclasses.dataclass(frozen=True)
+class EvaluateConfig:
+    checkpoint: Path
+    asset: str
+    out: Path
+    assets_dir: Path = Path("out/assets")
+    robot: str = "sawyer"
+    arms: int = 2
+    order: str = "sequential"
+    runs: int = 50
+    seed: int = 1000  # disjoint from exploration seeds by default
+    attempts: int = 5  # samples per run when the grasp cannot be planned
+    estimator: str = "icp"  # icp | oracle
+    workers: int = 1
+    scan_points: int = 2048
+    scan_width: int = 320
+    scan_height: int = 240
+
+
+@dataclasses.dataclass
+class EvaluateResult:
+    cell: str
+    runs: int
+    successes: int
+    rate: float
+    interval: tuple[float, float]
+    causes: dict[str, int]
+    table_md: Path
+    table_csv: Path
+    cell_parquet: Path
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """95 % Wilson score interval of a binomial proportion."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = successes / n
+    den = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def _run(cfg: EvaluateConfig, r: int, cell_dir: Path) -> dict:
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1):
+        return _run_one(cfg, r, cell_dir)
+
+
+def _run_one(cfg: EvaluateConfig, r: int, cell_dir: Path) -> dict:
+    import torch
+
+    from vmao_data.episode import EpisodeConfig, assign_arms, run_episode
+    from vmao_data.explore import trial_seed
+    from vmao_data.grasp import ContactTuple
+    from vmao_data.pose_estimation import ICPEstimator, OracleEstimator
+    from vmao_data.scan import ScanConfig, scan_scene
+    from vmao_data.scene import SceneConfig, build_scene
+    from vmao_model.checkpoint import load_model
+    from vmao_model.cvae import ContactCVAE
+    from vmao_model.data import rgb_to_float
+
+    torch.set_num_threads(1)
+    seed = trial_seed(cfg.seed, r)
+    scene = build_scene(SceneConfig(asset=cfg.asset, assets_dir=cfg.assets_dir, robot=cfg.robot, n_arms=cfg.arms,
+                                    seed=seed))
+    scan = scan_scene(scene, ScanConfig(width=cfg.scan_width, height=cfg.scan_height, n_points=cfg.scan_points))
+    estimator = ICPEstimator() if cfg.estimator == "icp" else OracleEstimator()
+    est = estimator.estimate(scan, scene.asset)
+    model = load_model(cfg.checkpoint)
+    xyz = torch.as_tensor(scan.xyz, dtype=torch.float32)
+    rgb = rgb_to_float(scan.rgb)
+    from vmao_model.sampling import sample_contact_tuples
+
+    # Per part: K tuples inside that part's affordance region, one set of draws per run.
+    per_part = []
+    gen = torch.Generator().manual_seed(seed)
+    for i, name in enumerate(scene.part_names):
+        mask = torch.as_tensor(scan.affordance & (scan.part == i))
+        if not bool(mask.any()):
+            raise VmaoError(f"run {r}: part {name!r} has no affordance points in the scan")
+        idx, pts = sample_contact_tuples(model, xyz, rgb, mask, cfg.attempts, generator=gen)
+        per_part.append((idx.numpy(), pts.numpy()))
+    # The probability map to audit: the CVAE at the prior mean z = 0, or Top-1's prediction. [N, 2]
+    with torch.no_grad():
+        latent = model.cfg.latent_dim if isinstance(model, ContactCVAE) else 0
+        out = model(xyz[None], rgb[None], z=torch.zeros(1, latent)) if latent else model(xyz[None], rgb[None])
+    probs = torch.sigmoid(out.logits[0]).numpy().astype(np.float32)
+    outcome, attempts, contacts = None, 0, []
+    for a in range(cfg.attempts):
+        attempts = a + 1
+        tuples = []
+        for i, name in enumerate(scene.part_names):
+            T = est[name]
+            f1, f2 = (T[:3, :3].T @ (per_part[i][1][a, k].astype(np.float64) - T[:3, 3]) for k in (0, 1))
+            tuples.append(ContactTuple(i, f1, f2, int(per_part[i][0][a, 0]), int(per_part[i][0][a, 1])))
+        contacts = assign_arms(scene, tuples)
+        outcome = run_episode(scene, contacts, EpisodeConfig(order=cfg.order, seed=seed))
+        if outcome.cause not in ("ik_failed", "no_path"):
+            break
+    truth = scene.initial.part_poses
+    pose_err = [float(np.linalg.norm(est[n][:3, 3] - truth[i][:3, 3])) for i, n in enumerate(scene.part_names)]
+    stem = cell_dir / f"run_{r:04d}"
+    save_npz(stem.with_suffix(".npz"), xyz=scan.xyz, rgb=scan.rgb, part=scan.part, affordance=scan.affordance,
+             probability=probs)
+    (stem.with_suffix(".json")).write_text(json.dumps({
+        "asset": cfg.asset, "robot": cfg.robot, "arms": cfg.arms, "order": cfg.order, "seed": seed, "run": r,
+        "contacts": [{"part": scene.part_names[c.part], "finger1": list(map(float, c.finger1)),
+                      "finger2": list(map(float, c.finger2))} for c in contacts],
+        "outcome": {"success": outcome.success, "cause": outcome.cause, "detail": outcome.detail},
+        "attempts": attempts, "pose_estimate_error_m": pose_err, "probability": stem.with_suffix(".npz").name,
+    }, indent=2, sort_keys=True))
+    return {"run": r, "seed": seed, "success": outcome.success, "cause": outcome.cause, "attempts": attempts,
+            "max_part_error_m": float(outcome.part_errors[:, 0].max()),
+            "max_pose_estimate_error_m": max(pose_err), "sim_seconds": outcome.sim_seconds,
+            "wall_seconds": outcome.wall_seconds}
+
+
+def evaluate(cfg: EvaluateConfig) -> EvaluateResult:
+    from vmao_model.checkpoint import load_checkpoint
+
+    if cfg.runs < 1:
+        raise VmaoError(f"--runs must be at least 1, got {cfg.runs}")
+    if cfg.estimator not in ("icp", "oracle"):
+        raise VmaoError(f"unknown pose estimator {cfg.estimator!r}; one of icp, oracle")
+    ckpt = load_checkpoint(cfg.checkpoint)
+    method = METHODS.get(ckpt.model_kind, ckpt.model_kind)
+    trained_on = ckpt.dataset.get("config", {}).get("asset")
+    cell = f"{cfg.robot}__{ckpt.model_kind}__{cfg.order}__{cfg.asset}"
+    cell_dir = Path(cfg.out) / "episodes" / cell
+    cell_dir.mkdir(parents=True, exist_ok=True)
+    (Path(cfg.out) / "cells").mkdir(parents=True, exist_ok=True)
+    if cfg.workers > 1:
+        import concurrent.futures
+        import multiprocessing
+
+        with concurrent.futures.ProcessPoolExecutor(cfg.workers, mp_context=multiprocessing.get_context("spawn")) as ex:
+            rows = list(ex.map(_run, [cfg] * cfg.runs, range(cfg.runs), [cell_dir] * cfg.runs))
+    else:
+        rows = [_run(cfg, r, cell_dir) for r in range(cfg.runs)]
+    table = pa.Table.from_pylist([{**row, "robot": cfg.robot, "method": method, "order": cfg.order,
+                                   "asset": cfg.asset, "checkpoint": str(cfg.checkpoint),
+                                   "trained_on": trained_on or "", "snapshot_id": ckpt.snapshot_id}
+                                  for row in rows])
+    cell_path = Path(cfg.out) / "cells" / f"{cell}.parquet"
+    tmp = cell_path.with_suffix(".tmp")
+    pq.write_table(table, tmp)
+    tmp.replace(cell_path)
+    (Path(cfg.out) / "manifest.json").write_text(json.dumps({"stage": "evaluate", "code": code_version(),
+                                                             "last_cell": cell, "config": {k: str(v) for k, v in
+                                                                                           dataclasses.asdict(cfg).items()}},
+                                                            indent=2, sort_keys=True))
+    md, csv = write_table(Path(cfg.out))
+    wins = sum(r["success"] for r in rows)
+    causes: dict[str, int] = {}
+    for r in rows:
+        causes[r["cause"]] = causes.get(r["cause"], 0) + 1
+    return EvaluateResult(cell, len(rows), wins, wins / len(rows), wilson_interval(wins, len(rows)), causes, md, csv,
+                          cell_path)
+
+
+def write_table(out: Path) -> tuple[Path, Path]:
+    """Table 1 (robot x method x grasp order rows, one column per object) from every cell in ``out``."""
+    cells = sorted((out / "cells").glob("*.parquet"))
+    rows = pa.concat_tables([pq.read_table(c) for c in cells]).to_pylist() if cells else []
+    groups: dict[tuple, dict[str, list[bool]]] = {}
+    assets: list[str] = []
+    for r in rows:
+        groups.setdefault((r["robot"], r["method"], r["order"]), {}).setdefault(r["asset"], []).append(r["success"])
+        if r["asset"] not in assets:
+            assets.append(r["asset"])
+    assets.sort()
+    header = "| robot | method | grasp order | " + " | ".join(assets) + " |"
+    lines = ["# Success rate of manipulation (%, 95 % Wilson interval, runs)", "", header,
+             "|" + "---|" * (3 + len(assets))]
+    csv_rows = []
+    for (robot, method, order) in sorted(groups):
+        cells_txt = []
+        for a in assets:
+            res = groups[(robot, method, order)].get(a)
+            if not res:
+                cells_txt.append("")
+                continue
+            k, n = sum(res), len(res)
+            lo, hi = wilson_interval(k, n)
+            cells_txt.append(f"{100 * k / n:.1f} [{100 * lo:.1f}, {100 * hi:.1f}] (n={n})")
+            csv_rows.append({"robot": robot, "method": method, "order": order, "asset": a, "runs": n,
+                             "successes": k, "rate": k / n, "wilson_low": lo, "wilson_high": hi})
+        lines.append(f"| {robot} | {method} | {order} | " + " | ".join(cells_txt) + " |")
+    md = out / "table.md"
+    md.write_text("\n".join(lines) + "\n")
+    csv = out / "table.csv"
+    pacsv.write_csv(pa.Table.from_pylist(csv_rows) if csv_rows else pa.table({"robot": pa.array([], pa.string())}),
+                    csv)
+    return md, csv
