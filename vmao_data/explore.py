@@ -8,7 +8,8 @@ content does not depend on how many workers ran a round, or on which backend; an
 killed and resumed continues with the same pool it would have had (the pool is rebuilt from the
 stored records, the same way after every commit).
 
-Per trial (Algorithm 1's loop body): ``s ~ T``; for each arm, move each finger point of ``s`` to a
+The first ``|D|`` trials execute the seed demos unchanged, so D itself is verified in simulation.
+Per trial after them (Algorithm 1's loop body): ``s ~ T``; for each arm, move each finger point of ``s`` to a
 random canonical-cloud point within ``radius`` inside the part's affordance region
 (:func:`perturb_contacts`); execute with the episode runner; record the outcome (successes join
 ``T``; failures are stored with their cause). One commit per round, through this one writer
@@ -78,18 +79,29 @@ def trial_seed(seed: int, i: int) -> int:
     return int(np.random.SeedSequence([seed, i]).generate_state(1, dtype=np.uint32)[0])
 
 
+SAME_FACE_COS = np.cos(np.radians(45.0))
+
+
 def perturb_contacts(rng: np.random.Generator, tuple_: PartTuple, cloud: dict, radius: float) -> PartTuple:
     """Algorithm 1's inner loop: each finger point moves to a random point of its part's canonical
     cloud within ``radius`` inside the affordance region (the nearest such point if none is that
-    close). ``cloud``: ``points.npz`` arrays (part-frame xyz, part, affordance)."""
+    close). ``cloud``: ``points.npz`` arrays (part-frame xyz, normal, part, affordance).
+
+    One refinement of the paper's wording: the neighbourhood is taken on the face the finger
+    touches (surface normal within 45 degrees of the normal at the original point). On a 12 mm
+    plier handle a 1 cm ball also reaches the top face, where a finger pair stops being a grasp;
+    this keeps the exploration about where the fingers go, not whether they oppose each other.
+    """
     out = []
     for part, fingers in enumerate(tuple_):
         idx = np.flatnonzero((cloud["part"] == part) & cloud["affordance"])
         pts = cloud["xyz"][idx].astype(np.float64)
+        nrm = cloud["normal"][idx].astype(np.float64)
         moved = []
         for f in fingers:
             d = np.linalg.norm(pts - f, axis=1)
-            near = np.flatnonzero(d < radius)
+            n0 = nrm[np.argmin(d)]
+            near = np.flatnonzero((d < radius) & (nrm @ n0 > SAME_FACE_COS))
             moved.append(pts[rng.choice(near)] if len(near) else pts[np.argmin(d)])
         out.append((moved[0], moved[1]))
     return out
@@ -156,8 +168,11 @@ def _run_trial(cfg: ExploreConfig, i: int, pool: list[PartTuple]) -> EpisodeReco
     scene = build_scene(SceneConfig(asset=cfg.asset, assets_dir=cfg.assets_dir, robot=cfg.robot, n_arms=cfg.arms,
                                     seed=s))
     cloud = dict(np.load(Path(scene.asset["dir"]) / scene.asset["points"]))
-    base = pool[int(rng.integers(len(pool)))]
-    tuple_ = perturb_contacts(rng, base, cloud, cfg.radius)
+    n_demos = len(demo_pool(scene.asset))
+    if i < n_demos:  # the first trials execute the seed demos themselves (D is verified, not assumed)
+        tuple_ = pool[i]
+    else:
+        tuple_ = perturb_contacts(rng, pool[int(rng.integers(len(pool)))], cloud, cfg.radius)
     contacts = assign_arms(scene, [ContactTuple(p, f1, f2) for p, (f1, f2) in enumerate(tuple_)])
     scan = scan_scene(scene, ScanConfig(width=cfg.scan_width, height=cfg.scan_height, n_points=cfg.scan_points))
     outcome = run_episode(scene, contacts, EpisodeConfig(order=cfg.order, seed=s))

@@ -13,7 +13,11 @@ Stage kinds and their settings (paths are relative to the work folder unless abs
   ``scan_height`` (assets from the last build-assets stage)
 - ``tag``: ``dataset``, ``tag``; optional ``publish`` = a folder (relative to the pipeline file's
   repository root, e.g. ``datasets/NAME``) where the version is recorded in ``versions.json``
-- ``train``, ``evaluate``, ``view``: see :mod:`vmao_data.pipeline_stages`
+- ``train``: ``model`` (cvae | top1), ``steps``, ``batch``, ``seed``, ``lr``, ``out``, ``model_config``
+  (ModelConfig fields) — trains on the last tag stage's frozen version
+- ``evaluate``: ``asset``, ``robot``, ``arms``, ``order``, ``runs``, ``seed``, ``attempts``, ``estimator``,
+  ``out`` — evaluates the last train stage's checkpoint
+- ``view``: ``episode``, ``save`` — an .rrd of one episode of the last tagged dataset
 """
 
 from __future__ import annotations
@@ -220,8 +224,64 @@ def _publish(folder: Path, record: dict, ds) -> None:
     (folder / "README.md").write_text("\n".join(card))
 
 
+def _train(st: dict, ctx: dict) -> dict:
+    from vmao_model.cvae import ModelConfig
+    from vmao_model.train import TrainConfig, train
+
+    tag = _last(ctx, "tag")
+    out = _path(ctx, st.get("out", f"runs/{st.get('model', 'cvae')}"))
+    model_cfg = ModelConfig(**{k: tuple(tuple(x) if isinstance(x, list) else x for x in v) if isinstance(v, list) else v
+                               for k, v in st.get("model_config", {}).items()})
+    r = train(TrainConfig(dataset=f"{tag['dataset']}@{tag['tag']}", out=out, model=st.get("model", "cvae"),
+                          steps=st.get("steps", 200), batch=st.get("batch", 4), seed=st.get("seed", 0),
+                          lr=st.get("lr", 1e-3), model_config=model_cfg, val_fraction=st.get("val_fraction", 0.2)))
+    return {"checkpoint": str(r.checkpoint), "run": str(out), "rrd": str(r.rrd) if r.rrd else "",
+            "final": r.final, "snapshot_id": tag["snapshot_id"], "_hash": sha256_file(Path(r.checkpoint))}
+
+
+def _train_there(st: dict, ctx: dict, outputs: dict) -> bool:
+    return Path(outputs["checkpoint"]).is_file()
+
+
+def _evaluate(st: dict, ctx: dict) -> dict:
+    from vmao_data.evaluate import EvaluateConfig, evaluate
+
+    ckpt = _last(ctx, "train")["checkpoint"]
+    assets = Path(_last(ctx, "build-assets")["assets_dir"])
+    out = _path(ctx, st.get("out", "evaluation"))
+    keys = ("asset", "robot", "arms", "order", "runs", "seed", "attempts", "estimator", "workers", "scan_points",
+            "scan_width", "scan_height")
+    r = evaluate(EvaluateConfig(checkpoint=Path(ckpt), out=out, assets_dir=assets, **{k: st[k] for k in keys if k in st}))
+    return {"out": str(out), "table": str(r.table_md), "cell": r.cell, "runs": r.runs, "successes": r.successes,
+            "_hash": sha256_file(r.cell_parquet)}
+
+
+def _evaluate_there(st: dict, ctx: dict, outputs: dict) -> bool:
+    return Path(outputs["table"]).is_file()
+
+
+def _view(st: dict, ctx: dict) -> dict:
+    from vmao_data.view import ViewConfig, view
+
+    tag = _last(ctx, "tag")
+    save = _path(ctx, st.get("save", "episode.rrd"))
+    assets = Path(_last(ctx, "build-assets")["assets_dir"])
+    r = view(ViewConfig(dataset=f"{tag['dataset']}@{tag['tag']}", episode=int(st.get("episode", 0)), save=save,
+                        assets_dir=assets))
+    return {"rrd": str(save), "episode": int(st.get("episode", 0)), "stored_cause": r.stored.get("cause"),
+            "replayed_cause": (r.replayed or {}).get("cause"), "cause_matches": r.cause_matches,
+            "_hash": sha256_file(save)}
+
+
+def _view_there(st: dict, ctx: dict, outputs: dict) -> bool:
+    return Path(outputs["rrd"]).is_file()
+
+
 STAGES: dict[str, Stage] = {
     "build-assets": Stage(_build_assets, _assets_there),
     "explore": Stage(_explore, _dataset_there),
     "tag": Stage(_tag, _tag_there),
+    "train": Stage(_train, _train_there),
+    "evaluate": Stage(_evaluate, _evaluate_there),
+    "view": Stage(_view, _view_there),
 }
