@@ -468,8 +468,10 @@ def view_cmd(
                                           help="Dataset version holding the episode."),
     episode: Optional[int] = typer.Option(None, "--episode", help="Episode id in --dataset."),
     evaluation: Optional[Path] = typer.Option(None, "--evaluation", metavar="DIR",
-                                              help="Evaluation folder (reads DIR/episodes/run_XXXX.json)."),
+                                              help="Evaluation folder (reads DIR/episodes/CELL/run_XXXX.json)."),
     run: Optional[int] = typer.Option(None, "--run", help="Run index in --evaluation."),
+    cell: Optional[str] = typer.Option(None, "--cell", metavar="ROBOT__METHOD__ORDER__ASSET",
+                                       help="Evaluation cell, when several hold the run."),
     checkpoint: Optional[Path] = typer.Option(None, help="Model checkpoint (.pt or run folder): log its "
                                               "per-finger contact probability on the scan."),
     save: Optional[Path] = typer.Option(None, "--save", metavar="FILE.rrd",
@@ -486,7 +488,7 @@ def view_cmd(
     from vmao_data.view import ViewConfig, view
 
     _dataset_logs()
-    cfg = ViewConfig(dataset=dataset, episode=episode, evaluation=evaluation, run=run, checkpoint=checkpoint,
+    cfg = ViewConfig(dataset=dataset, episode=episode, evaluation=evaluation, run=run, cell=cell, checkpoint=checkpoint,
                      save=save, assets_dir=assets, record_every=record_every, replay=not no_replay, samples=samples)
     with err.status("replaying the episode") if err.is_terminal and not no_replay else _nullcontext():
         r = view(cfg)

@@ -61,3 +61,22 @@ def test_bad_pipeline_files(tmp_path):
     bad.write_text("[[stage]\n")
     r = CliRunner().invoke(app, ["run", str(bad)])
     assert r.exit_code == 2 and "not valid TOML" in r.output
+
+
+def test_every_shipped_pipeline_file_is_valid():
+    from vmao_data.pipeline import load_pipeline
+
+    files = sorted((REPO / "pipelines").rglob("*.toml"))
+    assert len(files) >= 16  # quickstart, its CI profile, and the paper's 14 experiments
+    paper = [f for f in files if f.parent.name == "paper"]
+    assert len(paper) == 14
+    for f in files:
+        stages = load_pipeline(f)["stage"]
+        assert stages[0]["kind"] == "build-assets"
+        evaluations = [s for s in stages if s["kind"] == "evaluate"]
+        if f in paper:
+            assert all(s["runs"] == 50 for s in evaluations)  # the paper's run count
+            orders = {s["order"] for s in evaluations}
+            sticks = "three_sticks" in f.name
+            assert orders == ({"sequential", "sequential-parallel", "parallel"} if sticks else {"sequential", "parallel"})
+            assert {s["model"] for s in stages if s["kind"] == "train"} == {"cvae", "top1"}
