@@ -47,10 +47,14 @@ def site_pose(d: mujoco.MjData, site: int) -> np.ndarray:
 
 
 def pose_error(T_target: np.ndarray, T: np.ndarray) -> np.ndarray:
-    """[6]: position error and rotation-vector error (world frame) from T to T_target."""
+    """[6]: position error and rotation-vector error (world frame) from T to T_target.
+
+    MuJoCo's quaternion helpers instead of scipy: this runs every control period of every arm."""
     e = np.empty(6)
     e[:3] = T_target[:3, 3] - T[:3, 3]
-    e[3:] = Rotation.from_matrix(T_target[:3, :3] @ T[:3, :3].T).as_rotvec()
+    q = np.empty(4)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(T_target[:3, :3] @ T[:3, :3].T).ravel())
+    mujoco.mju_quat2Vel(e[3:], q, 1.0)
     return e
 
 
@@ -122,12 +126,16 @@ class OperationalSpaceController:
         self._jacr = np.zeros((3, m.nv))
         self._M = np.zeros((m.nv, m.nv))
 
-    def torques(self, d: mujoco.MjData, target: np.ndarray, q_posture: np.ndarray) -> np.ndarray:
+    def torques(self, d: mujoco.MjData, target: np.ndarray, q_posture: np.ndarray,
+                M_full: np.ndarray | None = None) -> np.ndarray:
+        """``M_full``: the dense mass matrix of ``d`` when the caller already has it (shared by arms)."""
         arm = self.arm
         mujoco.mj_jacSite(self.m, d, self._jacp, self._jacr, arm.site)
         J = np.vstack([self._jacp[:, arm.dof], self._jacr[:, arm.dof]])
-        mujoco.mj_fullM(self.m, self._M, d.qM)
-        M = self._M[np.ix_(arm.dof, arm.dof)]
+        if M_full is None:
+            mujoco.mj_fullM(self.m, self._M, d.qM)
+            M_full = self._M
+        M = M_full[np.ix_(arm.dof, arm.dof)]
         Minv = np.linalg.inv(M)
         Lam_inv = J @ Minv @ J.T
         Lam = np.linalg.inv(Lam_inv + 1e-6 * np.eye(6))
@@ -143,11 +151,14 @@ class OperationalSpaceController:
         tau += d.qfrc_bias[arm.dof]
         return np.clip(tau, self.lo, self.hi)
 
-    def joint_torques(self, d: mujoco.MjData, q_target: np.ndarray, kp: float = 100.0) -> np.ndarray:
+    def joint_torques(self, d: mujoco.MjData, q_target: np.ndarray, kp: float = 100.0,
+                      M_full: np.ndarray | None = None) -> np.ndarray:
         """Computed-torque joint tracking ``M (kp e - kd qd) + bias``, critically damped."""
         arm = self.arm
-        mujoco.mj_fullM(self.m, self._M, d.qM)
-        M = self._M[np.ix_(arm.dof, arm.dof)]
+        if M_full is None:
+            mujoco.mj_fullM(self.m, self._M, d.qM)
+            M_full = self._M
+        M = M_full[np.ix_(arm.dof, arm.dof)]
         qd = d.qvel[arm.dof]
         tau = M @ (kp * (q_target - d.qpos[arm.qpos]) - 2 * np.sqrt(kp) * qd) + d.qfrc_bias[arm.dof]
         return np.clip(tau, self.lo, self.hi)

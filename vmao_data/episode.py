@@ -62,6 +62,7 @@ class EpisodeConfig:
     max_sim_seconds: float = 40.0
     slip_tolerance: float = 0.02  # m of drift between a gripper and its part
     record_every: int = 0  # control periods between trajectory samples (0: no trajectory)
+    corrections: int = 2  # corrective OCAO moves from the measured state when the goal is missed
 
 
 @dataclasses.dataclass
@@ -138,6 +139,7 @@ class _Episode:
         self.scene, self.cfg, self.m = scene, cfg, scene.model
         self.d = scene.reset()
         self.scratch = mujoco.MjData(self.m)
+        self.M_full = np.zeros((self.m.nv, self.m.nv))
         # A copy of the model for planning, with a margin on every arm geom so that near misses
         # between arms are reported as contacts (see _hit).
         self.plan_model = copy.copy(self.m)
@@ -215,11 +217,14 @@ class _Episode:
         """Advance ``n_control`` control periods holding the current targets."""
         cfg = self.cfg
         for _ in range(n_control):
+            mujoco.mj_fullM(self.m, self.M_full, self.d.qM)  # once per period, shared by the arms
             for k, a in enumerate(self.arms):
                 if self.joint_target[k] is not None:
-                    self.d.ctrl[a.actuators] = self.osc[k].joint_torques(self.d, self.joint_target[k])
+                    self.d.ctrl[a.actuators] = self.osc[k].joint_torques(self.d, self.joint_target[k],
+                                                                         M_full=self.M_full)
                 else:
-                    self.d.ctrl[a.actuators] = self.osc[k].torques(self.d, self.targets[k], self.posture[k])
+                    self.d.ctrl[a.actuators] = self.osc[k].torques(self.d, self.targets[k], self.posture[k],
+                                                                   M_full=self.M_full)
                 self.d.ctrl[a.gripper_actuators] = self.grip[k]
             mujoco.mj_step(self.m, self.d, nstep=cfg.control_every)
             self.steps += cfg.control_every
@@ -248,11 +253,15 @@ class _Episode:
         self.step(max(1, int(round(seconds / (self.m.opt.timestep * self.cfg.control_every)))), **kw)
 
     def _check_arm_collisions(self) -> None:
-        for c in self.d.contact[:self.d.ncon]:
-            a, b = self.arm_of_geom[c.geom1], self.arm_of_geom[c.geom2]
-            if a >= 0 and b >= 0 and a != b:
-                raise EpisodeFailure("arms_collided", f"arm{a} touched arm{b} "
-                                     f"({self.m.geom(c.geom1).name} / {self.m.geom(c.geom2).name})")
+        if self.d.ncon == 0:
+            return
+        g = self.d.contact.geom[:self.d.ncon]  # [ncon, 2], vectorised: this runs every period
+        owner = self.arm_of_geom[g]
+        hit = np.flatnonzero((owner[:, 0] >= 0) & (owner[:, 1] >= 0) & (owner[:, 0] != owner[:, 1]))
+        if len(hit):
+            (g1, g2), (a, b) = g[hit[0]], owner[hit[0]]
+            raise EpisodeFailure("arms_collided", f"arm{a} touched arm{b} "
+                                 f"({self.m.geom(g1).name} / {self.m.geom(g2).name})")
 
     def _check_slip(self) -> None:
         poses = self.scene.part_poses(self.d)
@@ -453,9 +462,10 @@ class _Episode:
         return site_pose(self.scratch, self.arms[k].site)
 
     # --- moving with OCAO ---------------------------------------------------------------------
-    def move_to_goal(self) -> None:
+    def move_to_goal(self, lift_height: float | None = None) -> None:
         """Drive every grasped part to the goal: root pose if the root is held, and each joint whose
-        parent and child parts are both held; grippers follow OCAO's targets."""
+        parent and child parts are both held; grippers follow OCAO's targets, computed from the
+        measured part poses and joint axes at the start of the move."""
         scene, m, d = self.scene, self.m, self.d
         info = scene.asset
         names = list(scene.part_names)
@@ -476,9 +486,11 @@ class _Episode:
         root_now = poses[root]
         root_goal = goal.part_poses[root] if root in held_parts else root_now
         grip_now = {k: site_pose(d, self.arms[k].site) for k in self.held}
+        for k, part in self.held.items():  # slip is measured within each move, from where it starts
+            self.grasp_rel[k] = np.linalg.inv(poses[part]) @ grip_now[k]
         # The path of the root: lift, translate+rotate, lower; joints move during the middle leg.
         lift = np.eye(4)
-        lift[2, 3] = self.cfg.lift_height if root in held_parts else 0.0
+        lift[2, 3] = (self.cfg.lift_height if lift_height is None else lift_height) if root in held_parts else 0.0
         waypoints = [root_now, lift @ root_now, lift @ root_goal, root_goal]
         legs = [(waypoints[i], waypoints[i + 1]) for i in range(3)]
         # The goal must be reachable with the grasps held: IK for every gripper's final target.
@@ -559,6 +571,13 @@ def run_episode(scene: Scene, contacts: list[ContactTuple], cfg: EpisodeConfig) 
         for group in groups:
             ep.execute_grasps(group, contacts)
             ep.move_to_goal()
+        for _ in range(cfg.corrections):
+            # Closed loop on the object: OCAO again from the measured state, without the lift, while
+            # the result is outside the tolerance (the grasps give a little under load).
+            pe, je = ep.errors()
+            if ep.within_tolerance(pe, je):
+                break
+            ep.move_to_goal(lift_height=0.0)
         pe, je = ep.errors()
         if not ep.within_tolerance(pe, je):
             cause = "goal_not_reached"
