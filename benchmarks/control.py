@@ -19,6 +19,7 @@ import numpy as np
 from benchmarks import Result, register
 
 EPISODES_PER_CELL = 20
+SPEED_SEED = 4
 
 
 def _assets(tmp: Path) -> Path:
@@ -47,8 +48,10 @@ def bench_control() -> list[Result]:
     with tempfile.TemporaryDirectory() as tmp:
         assets = _assets(Path(tmp))
         for robot in ("sawyer", "panda"):
-            scene = build_scene(SceneConfig(asset="pliers_b", assets_dir=assets, robot=robot, seed=1))
-            out = run_episode(scene, demo_contacts(scene, 1), EpisodeConfig(order="sequential", seed=1))
+            # A seeded sequential episode that runs to the end (grasp, move, correct) with both robots.
+            scene = build_scene(SceneConfig(asset="pliers_b", assets_dir=assets, robot=robot, seed=SPEED_SEED))
+            out = run_episode(scene, demo_contacts(scene, SPEED_SEED),
+                              EpisodeConfig(order="sequential", seed=SPEED_SEED))
             raw = _raw_rate(scene.model, scene.reset())
             loop = out.sim_steps / max(out.wall_seconds - out.plan_seconds, 1e-9)
             whole = out.sim_steps / out.wall_seconds
