@@ -453,9 +453,12 @@ def evaluate_cmd(
 
     if order not in ORDERS:
         raise VmaoError(f"unknown grasp order {order!r}; one of {', '.join(ORDERS)}")
-    r = evaluate(EvaluateConfig(checkpoint=checkpoint, asset=asset, out=out, assets_dir=assets, robot=robot,
-                                arms=arms, order=order, runs=runs, seed=seed, attempts=attempts,
-                                estimator=estimator, workers=workers, scan_points=scan_points))
+    cfg = EvaluateConfig(checkpoint=checkpoint, asset=asset, out=out, assets_dir=assets, robot=robot, arms=arms,
+                         order=order, runs=runs, seed=seed, attempts=attempts, estimator=estimator, workers=workers,
+                         scan_points=scan_points)
+    with progress() as bar:
+        task = bar.add_task(f"evaluate {asset} {robot} {order}", total=runs)
+        r = evaluate(cfg, on_run=lambda done, total: bar.update(task, completed=done))
     d = {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(r).items()}
     emit(d, as_json, f"{r.cell}: {r.successes}/{r.runs} = {100 * r.rate:.1f} % "
          f"[{100 * r.interval[0]:.1f}, {100 * r.interval[1]:.1f}]; table: {r.table_md}")
@@ -518,13 +521,19 @@ def run_cmd(
 
     _dataset_logs()
 
-    def on_stage(i: int, kind: str, status: str) -> None:
-        if status == "start":
-            err.print(f"stage {i} {kind} ...", highlight=False)
-        else:
-            err.print(f"stage {i} {kind}: {status}", highlight=False)
+    with progress() as bar:
+        task = bar.add_task("pipeline", total=None)
 
-    reports = run_pipeline(PipelineConfig(file=pipeline, workdir=workdir, force=force), on_stage=on_stage)
+        def on_stage(i: int, kind: str, status: str) -> None:
+            if status == "start":
+                bar.reset(task, total=None, description=f"stage {i} {kind}")
+            bar.console.print(f"stage {i} {kind}: {status if status != 'start' else '...'}", highlight=False)
+
+        def on_progress(done: int, total: int) -> None:
+            bar.update(task, completed=done, total=total)
+
+        reports = run_pipeline(PipelineConfig(file=pipeline, workdir=workdir, force=force), on_stage=on_stage,
+                               on_progress=on_progress)
     out = {"pipeline": str(pipeline), "stages": [dataclasses.asdict(r) for r in reports]}
     emit(out, as_json, "\n".join(f"{r.index} {r.kind:13s} {r.status:8s} {json.dumps(r.outputs, sort_keys=True)}"
                                    for r in reports))

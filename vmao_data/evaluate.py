@@ -21,6 +21,7 @@ import dataclasses
 import json
 import math
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import pyarrow as pa
@@ -152,7 +153,8 @@ def _run_one(cfg: EvaluateConfig, r: int, cell_dir: Path) -> dict:
             "wall_seconds": outcome.wall_seconds}
 
 
-def evaluate(cfg: EvaluateConfig) -> EvaluateResult:
+def evaluate(cfg: EvaluateConfig, on_run: Callable[[int, int], None] | None = None) -> EvaluateResult:
+    """Run the seeded runs of one cell; ``on_run(done, total)`` reports progress."""
     from vmao_model.checkpoint import load_checkpoint
 
     if cfg.runs < 1:
@@ -171,9 +173,17 @@ def evaluate(cfg: EvaluateConfig) -> EvaluateResult:
         import multiprocessing
 
         with concurrent.futures.ProcessPoolExecutor(cfg.workers, mp_context=multiprocessing.get_context("spawn")) as ex:
-            rows = list(ex.map(_run, [cfg] * cfg.runs, range(cfg.runs), [cell_dir] * cfg.runs))
+            rows = []
+            for row in ex.map(_run, [cfg] * cfg.runs, range(cfg.runs), [cell_dir] * cfg.runs):
+                rows.append(row)
+                if on_run:
+                    on_run(len(rows), cfg.runs)
     else:
-        rows = [_run(cfg, r, cell_dir) for r in range(cfg.runs)]
+        rows = []
+        for r in range(cfg.runs):
+            rows.append(_run(cfg, r, cell_dir))
+            if on_run:
+                on_run(len(rows), cfg.runs)
     table = pa.Table.from_pylist([{**row, "robot": cfg.robot, "method": method, "order": cfg.order,
                                    "asset": cfg.asset, "checkpoint": str(cfg.checkpoint),
                                    "trained_on": trained_on or "", "snapshot_id": ckpt.snapshot_id}

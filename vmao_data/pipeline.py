@@ -71,8 +71,10 @@ def _hash(obj) -> str:
     return hashlib.sha256(dumps_canonical(obj).encode()).hexdigest()
 
 
-def run_pipeline(cfg: PipelineConfig, on_stage: Callable[[int, str, str], None] | None = None) -> list[StageReport]:
-    """Run (or skip) every stage; ``on_stage(index, kind, status)`` is called as each one starts/ends."""
+def run_pipeline(cfg: PipelineConfig, on_stage: Callable[[int, str, str], None] | None = None,
+                 on_progress: Callable[[int, int], None] | None = None) -> list[StageReport]:
+    """Run (or skip) every stage; ``on_stage(index, kind, status)`` is called as each one starts/ends,
+    ``on_progress(done, total)`` as a long stage (explore, train, evaluate) advances."""
     import time
 
     doc = load_pipeline(cfg.file)
@@ -82,7 +84,8 @@ def run_pipeline(cfg: PipelineConfig, on_stage: Callable[[int, str, str], None] 
     state_path = workdir / "pipeline-state.json"
     state = json.loads(state_path.read_text()) if state_path.is_file() else {}
     ctx = {"workdir": workdir, "pipeline_file": Path(cfg.file), "pipeline_sha256": sha256_file(Path(cfg.file)),
-           "repo_root": _repo_root(Path(cfg.file)), "outputs": []}
+           "repo_root": _repo_root(Path(cfg.file)), "outputs": [],
+           "progress": on_progress or (lambda done, total: None)}
     reports = []
     upstream: list[str] = []
     for i, st in enumerate(doc["stage"]):
@@ -164,7 +167,8 @@ def _explore(st: dict, ctx: dict) -> dict:
         raise VmaoError(f"explore stage: unknown setting {sorted(unknown)[0]!r}")
     kw = {k: st[k] for k in EXPLORE_KEYS if k in st}
     # A dataset left by an interrupted run of this very stage is resumed (same config or refused).
-    r = explore(ExploreConfig(dataset=location, assets_dir=assets, resume=Path(location).exists(), **kw))
+    r = explore(ExploreConfig(dataset=location, assets_dir=assets, resume=Path(location).exists(), **kw),
+                on_round=lambda done, found, budget: ctx["progress"](done, budget))
     content = open_dataset(location).content_hash()
     return {"dataset": location, "snapshot_id": r.snapshot_id, "content_hash": content, "episodes": r.episodes,
             "successes": r.successes, "_hash": content}
@@ -234,7 +238,8 @@ def _train(st: dict, ctx: dict) -> dict:
                                for k, v in st.get("model_config", {}).items()})
     r = train(TrainConfig(dataset=f"{tag['dataset']}@{tag['tag']}", out=out, model=st.get("model", "cvae"),
                           steps=st.get("steps", 200), batch=st.get("batch", 4), seed=st.get("seed", 0),
-                          lr=st.get("lr", 1e-3), model_config=model_cfg, val_fraction=st.get("val_fraction", 0.2)))
+                          lr=st.get("lr", 1e-3), model_config=model_cfg, val_fraction=st.get("val_fraction", 0.2)),
+              on_step=lambda step, total, losses: ctx["progress"](step, total))
     return {"checkpoint": str(r.checkpoint), "run": str(out), "rrd": str(r.rrd) if r.rrd else "",
             "final": r.final, "snapshot_id": tag["snapshot_id"], "_hash": sha256_file(Path(r.checkpoint))}
 
@@ -251,7 +256,8 @@ def _evaluate(st: dict, ctx: dict) -> dict:
     out = _path(ctx, st.get("out", "evaluation"))
     keys = ("asset", "robot", "arms", "order", "runs", "seed", "attempts", "estimator", "workers", "scan_points",
             "scan_width", "scan_height")
-    r = evaluate(EvaluateConfig(checkpoint=Path(ckpt), out=out, assets_dir=assets, **{k: st[k] for k in keys if k in st}))
+    r = evaluate(EvaluateConfig(checkpoint=Path(ckpt), out=out, assets_dir=assets, **{k: st[k] for k in keys if k in st}),
+                 on_run=ctx["progress"])
     return {"out": str(out), "table": str(r.table_md), "cell": r.cell, "runs": r.runs, "successes": r.successes,
             "_hash": sha256_file(r.cell_parquet)}
 
