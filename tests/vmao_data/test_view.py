@@ -15,6 +15,8 @@ from vmao_data.explore import ExploreConfig, explore
 from vmao_data.view import ViewConfig, view
 
 RERUN = shutil.which("rerun")
+# The .rrd checks need Rerun's own CLI, which rerun-sdk installs: its absence is a failure, not a skip.
+assert RERUN is not None, "the rerun CLI (installed with rerun-sdk) is not on PATH"
 EXPECTED = {"/world/scan", "/world/contacts/arm0", "/world/contacts/arm1", "/world/object/link_0",
             "/world/object/link_1", "/world/object/link_0/points", "/world/arm0/grip", "/world/arm0/path",
             "/world/arm1/path", "/world/goal/link_0", "/world/table", "/world/cameras/scan0",
@@ -64,7 +66,6 @@ def _tiny_checkpoint(path, snapshot_id):
     return path
 
 
-@pytest.mark.skipif(RERUN is None, reason="the rerun CLI is not installed")
 def test_view_dataset_episode_replays_and_writes_a_valid_rrd(tiny, catalog_assets, tmp_path):
     rrd = tmp_path / "episode.rrd"
     ckpt = _tiny_checkpoint(tmp_path / "tiny.pt", tiny["snapshot"])
@@ -89,7 +90,6 @@ def test_view_dataset_episode_replays_and_writes_a_valid_rrd(tiny, catalog_asset
     assert not list(tmp_path.glob(".*.tmp"))  # written atomically
 
 
-@pytest.mark.skipif(RERUN is None, reason="the rerun CLI is not installed")
 def test_view_evaluation_run_with_probability_map(tiny, catalog_assets, tmp_path):
     """A run file as the evaluator writes it: contacts in the part frame, outcome, probability npz. Its
     stored cause is deliberately wrong: the difference is reported, not hidden."""
@@ -172,7 +172,6 @@ def test_view_bad_input_is_one_line_exit_2(tiny, tmp_path, args, message):
     assert not rrd.exists()
 
 
-@pytest.mark.skipif(RERUN is None, reason="the rerun CLI is not installed")
 def test_view_replays_a_run_the_evaluator_wrote(tiny, catalog_assets, tmp_path):
     """The real evaluator's run file and npz (format drift between the two is caught here)."""
     from vmao_data.evaluate import EvaluateConfig, evaluate
