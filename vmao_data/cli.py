@@ -53,6 +53,13 @@ def progress() -> Progress:
                     TimeElapsedColumn(), console=err, transient=False, disable=not err.is_terminal)
 
 
+def _check_order(order: str) -> None:
+    from vmao_data.episode import ORDERS
+
+    if order not in ORDERS:
+        raise VmaoError(f"unknown grasp order {order!r}; one of {', '.join(ORDERS)}")
+
+
 def _split(values: list[str] | None) -> tuple[str, ...]:
     return tuple(v for item in (values or []) for v in item.split(",") if v)
 
@@ -448,11 +455,9 @@ def evaluate_cmd(
     """Closed-loop evaluation (scan, pose estimate, sample, plan, execute) in the paper's Table 1 layout."""
     import dataclasses
 
-    from vmao_data.episode import ORDERS
     from vmao_data.evaluate import EvaluateConfig, evaluate
 
-    if order not in ORDERS:
-        raise VmaoError(f"unknown grasp order {order!r}; one of {', '.join(ORDERS)}")
+    _check_order(order)
     cfg = EvaluateConfig(checkpoint=checkpoint, asset=asset, out=out, assets_dir=assets, robot=robot, arms=arms,
                          order=order, runs=runs, seed=seed, attempts=attempts, estimator=estimator, workers=workers,
                          scan_points=scan_points)
@@ -603,12 +608,11 @@ def execute_cmd(
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
 ):
     """Run one manipulation episode (grasp, OCAO move) and report its outcome."""
-    from vmao_data.episode import ORDERS, EpisodeConfig
+    from vmao_data.episode import EpisodeConfig
     from vmao_data.execute import ExecuteConfig, execute
     from vmao_data.scene import SceneConfig
 
-    if order not in ORDERS:
-        raise VmaoError(f"unknown grasp order {order!r}; one of {', '.join(ORDERS)}")
+    _check_order(order)
     cfg = ExecuteConfig(scene=SceneConfig(asset=asset, assets_dir=assets, robot=robot, n_arms=arms, seed=seed),
                         episode=EpisodeConfig(order=order, seed=seed), contacts=contacts,
                         demo_choice=seed if demo is None else demo, rrd=rrd)

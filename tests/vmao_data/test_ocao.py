@@ -36,42 +36,43 @@ def axes_now(m, d, info):
                       d.xaxis[m.joint(j["mjcf"]).id].copy()) for j in info["joints"]]
 
 
-@pytest.mark.parametrize("name", ["three_sticks", "laptop_a", "pliers_b"])
-def test_ocao_matches_forward_kinematics(catalog_assets, name):
-    info = json.loads((catalog_assets / name / "asset.json").read_text())
-    m = mujoco.MjModel.from_xml_path(str(catalog_assets / name / info["mjcf"]))
-    d = mujoco.MjData(m)
-    rng = np.random.default_rng(7)
-    for _ in range(5):
-        before, q0 = set_state(m, d, info, rng)
-        axes = axes_now(m, d, info)
-        after, q1 = set_state(m, d, info, rng)
-        G = part_transforms(info["root"], before[info["root"]], after[info["root"]], axes, list(q1 - q0))
-        for part in before:
-            assert np.abs(G[part] @ before[part] - after[part]).max() < 1e-9
-        # grippers rigidly attached to parts (grasp frames) follow their parts exactly
-        grasp = {p: np.eye(4) for p in before}
-        for p, X in grasp.items():
-            X[:3, :3] = Rotation.random(random_state=rng.integers(1 << 31)).as_matrix()
-            X[:3, 3] = rng.uniform(-0.05, 0.05, 3)
-        held = {f"arm{k}": p for k, p in enumerate(before)}
-        targets = gripper_targets(G, {g: before[p] @ grasp[p] for g, p in held.items()}, held)
-        for g, p in held.items():
-            assert np.abs(targets[g] - after[p] @ grasp[p]).max() < 1e-9
-
-
-def test_ocao_screw_joint_of_real_object(real_asset):
-    """A body with a slide and a hinge (the bottle's screw lid)."""
-    info = json.loads((real_asset / "asset.json").read_text())
-    m = mujoco.MjModel.from_xml_path(str(real_asset / info["mjcf"]))
-    d = mujoco.MjData(m)
-    rng = np.random.default_rng(3)
+def check_against_fk(m, d, info, rng) -> None:
+    """Two random states; OCAO's part transforms and gripper targets must match MuJoCo's FK to 1e-9."""
     before, q0 = set_state(m, d, info, rng)
     axes = axes_now(m, d, info)
     after, q1 = set_state(m, d, info, rng)
     G = part_transforms(info["root"], before[info["root"]], after[info["root"]], axes, list(q1 - q0))
     for part in before:
         assert np.abs(G[part] @ before[part] - after[part]).max() < 1e-9
+    # grippers rigidly attached to parts (grasp frames) follow their parts exactly
+    grasp = {p: np.eye(4) for p in before}
+    for p, X in grasp.items():
+        X[:3, :3] = Rotation.random(random_state=rng.integers(1 << 31)).as_matrix()
+        X[:3, 3] = rng.uniform(-0.05, 0.05, 3)
+    held = {f"arm{k}": p for k, p in enumerate(before)}
+    targets = gripper_targets(G, {g: before[p] @ grasp[p] for g, p in held.items()}, held)
+    for g, p in held.items():
+        assert np.abs(targets[g] - after[p] @ grasp[p]).max() < 1e-9
+
+
+def load(asset_dir):
+    info = json.loads((asset_dir / "asset.json").read_text())
+    m = mujoco.MjModel.from_xml_path(str(asset_dir / info["mjcf"]))
+    return info, m, mujoco.MjData(m)
+
+
+@pytest.mark.parametrize("name", ["three_sticks", "laptop_a", "pliers_b"])
+def test_ocao_matches_forward_kinematics(catalog_assets, name):
+    info, m, d = load(catalog_assets / name)
+    rng = np.random.default_rng(7)
+    for _ in range(5):
+        check_against_fk(m, d, info, rng)
+
+
+def test_ocao_screw_joint_of_real_object(real_asset):
+    """A body with a slide and a hinge (the bottle's screw lid)."""
+    info, m, d = load(real_asset)
+    check_against_fk(m, d, info, np.random.default_rng(3))
 
 
 def test_ocao_rejects_children_before_parents():
