@@ -39,7 +39,8 @@ def commit_info() -> dict:
         return subprocess.run(["git", *args], cwd=root, capture_output=True, text=True, check=True).stdout.strip()
 
     try:
-        changed = [line[3:] for line in git("status", "--porcelain", "--untracked-files=no").splitlines()]
+        # tracked files that differ from HEAD (staged or not); names only, so no column to cut
+        changed = git("diff", "HEAD", "--name-only").splitlines()
         return {"sha": git("rev-parse", "HEAD"), "branch": git("rev-parse", "--abbrev-ref", "HEAD"),
                 "dirty": bool(changed), "changed": changed}
     except (OSError, subprocess.CalledProcessError) as e:

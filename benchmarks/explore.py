@@ -120,7 +120,7 @@ def bench_explore() -> list[Result]:
                            "whole_run_efficiency": round(runs[1]["result"].wall_seconds
                                                          / (2 * runs[2]["result"].wall_seconds), 3),
                            "same_content_hash": runs[1]["content_hash"] == runs[2]["content_hash"],
-                           "trials_rerun_workers2": runs[2]["result"].trials_rerun,
+                           "trials_unused_workers2": runs[2]["result"].trials_unused,
                            "first_episodes_as_short_runs": prefix_same,
                            **_limits(runs)}))
     return rows

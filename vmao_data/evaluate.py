@@ -3,8 +3,9 @@
 ``evaluate(EvaluateConfig) -> EvaluateResult``. For each seeded run r: build the scene (seed from
 ``(seed, r)``), scan it, estimate the part poses from the scan (ICP, or the oracle), sample contact
 tuples for each part from the model (inside that part's affordance region of the scan), convert
-them into the part frames with the *estimated* poses, and execute; a run whose grasp cannot be
-planned (IK failed or no path) samples again, up to ``attempts``. Every number in the table comes
+them into the part frames with the *estimated* poses, and execute; a run whose first grasp cannot
+be planned (IK failed or no path, before any arm moved) samples again, up to ``attempts``; a
+planning failure of a later group, after the first has grasped and moved, ends the run as a failure. Every number in the table comes
 from executed episodes.
 
 Outputs under ``out/`` (cells accumulate, so several evaluations fill one table):
@@ -80,6 +81,15 @@ def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tup
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
+MOTION_PHASES = ("transit", "approach", "close", "lift", "move", "correction", "hold")
+
+
+def moved_before_failure(outcome) -> bool:
+    """Whether any arm moved (an episode phase began) before the episode ended: then a planning
+    failure of a later group is a failure of this run, not a reason to sample again."""
+    return any(phase in MOTION_PHASES for _, phase, _ in outcome.events)
+
+
 def _run(cfg: EvaluateConfig, r: int, cell_dir: Path) -> dict:
     from threadpoolctl import threadpool_limits
 
@@ -136,8 +146,8 @@ def _run_one(cfg: EvaluateConfig, r: int, cell_dir: Path) -> dict:
             tuples.append(ContactTuple(i, f1, f2, int(per_part[i][0][a, 0]), int(per_part[i][0][a, 1])))
         contacts = assign_arms(scene, tuples)
         outcome = run_episode(scene, contacts, EpisodeConfig(order=cfg.order, seed=seed))
-        if outcome.cause not in ("ik_failed", "no_path"):
-            break
+        if outcome.cause not in ("ik_failed", "no_path") or moved_before_failure(outcome):
+            break  # resample only while nothing has moved: a failure after execution is the run's result
     truth = scene.initial.part_poses
     pose_err = [float(np.linalg.norm(est[n][:3, 3] - truth[i][:3, 3])) for i, n in enumerate(scene.part_names)]
     stem = cell_dir / f"run_{r:04d}"

@@ -1,12 +1,16 @@
 """Exploration stage: Algorithm 1 of the appendix ("Contact Point Random Exploration") into a dataset.
 
-``explore(ExploreConfig) -> ExploreResult``. Trials run in *rounds* of ``batch_size`` episode ids.
-Round r samples its tuples from the pool as it stood after round r-1 (the seed demos plus every
-success so far, in episode-id order); trial i draws everything — its scene (object pose, joint
-angles, goal), which pool tuple it perturbs, the perturbation — from ``(seed, i)`` alone. So the
-content does not depend on how many workers ran a round, or on which backend; and a run that was
-killed and resumed continues with the same pool it would have had (the pool is rebuilt from the
-stored records, the same way after every commit).
+``explore(ExploreConfig) -> ExploreResult``. Trials run in *rounds* of ``batch_size`` episode ids
+(round k: ids ``k*batch .. (k+1)*batch - 1``). Round k samples its tuples from the pool as it stood
+after round k-2 (the seed demos plus every success with an id below ``(k-1)*batch``, in id order):
+one round of lag, so that round k+1 is already queued while round k runs and is committed, and no
+worker ever waits for a commit or for the slowest trial of a round (with a pool that depends on the
+previous round, up to a quarter of two workers' time went to waiting or to trials run again).
+Trial i draws everything else — its scene (object pose, joint angles, goal), which pool tuple it
+perturbs, the perturbation — from ``(seed, i)`` alone. So the content does not depend on how many
+workers ran a round, or on which backend; and a run that was killed and resumed continues with the
+same pool it would have had (the pool is rebuilt from the stored records, the same way after every
+commit).
 
 The first ``|D|`` trials execute the seed demos unchanged, so D itself is verified in simulation.
 Per trial after them (Algorithm 1's loop body): ``s ~ T``; for each arm, move each finger point of ``s`` to a
@@ -22,9 +26,11 @@ cluster) is :mod:`vmao_data.explore_backends`.
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import hashlib
 import time
+import types
 from pathlib import Path
 from typing import Callable
 
@@ -39,7 +45,7 @@ from vmao_data.explore_backends import trial_backend
 from vmao_data.manifest import sha256_file
 from vmao_data.trial import PHASES, PartTuple, TrialConfig, demo_pool, perturb_contacts, trial_seed
 
-__all__ = ["ExploreConfig", "ExploreProgress", "ExploreResult", "demo_pool", "explore", "perturb_contacts",
+__all__ = ["ExploreConfig", "ExploreProgress", "ExploreResult", "Pools", "demo_pool", "explore", "perturb_contacts",
            "pool_entry", "trial_seed"]
 
 
@@ -87,7 +93,7 @@ class ExploreResult:
     causes: dict[str, int]
     phase_seconds: dict[str, float]  # summed over this invocation's trials: trial.PHASES, plus "write"
     workers: int  # trials that could run at once
-    trials_rerun: int = 0  # trials started early with a pool that turned out different (run again)
+    trials_unused: int = 0  # trials of the next round started before the run reached its successes
 
 
 @dataclasses.dataclass(frozen=True)
@@ -115,6 +121,9 @@ class ExploreProgress:
         if self.successes > 0:
             eta = min(eta, (self.successes_wanted - self.successes) * self.trials_done / self.successes / self.rate)
         return max(eta, 0.0)
+
+
+POOL_FIELDS = ("initial_part_poses", "contact_points", "contact_part")  # what pool_entry reads
 
 
 def pool_entry(record: EpisodeRecord) -> PartTuple:
@@ -154,16 +163,16 @@ def explore(cfg: ExploreConfig, on_round: Callable[[ExploreProgress], None] | No
         raise VmaoError(f"asset {cfg.asset!r} has {len(asset['parts'])} parts: use --arms {len(asset['parts'])}")
     dcfg = dataset_config(cfg, asset)
     ds: Dataset = create_dataset(cfg.dataset, dcfg, storage_options=cfg.storage_options, exist_ok=cfg.resume)
-    pool, key = demo_pool(asset), b""
+    pools = Pools(demo_pool(asset))
     done = [int(i) for i in ds.episode_ids()]
     if done != list(range(len(done))):
         raise VmaoError(f"{cfg.dataset}: stored episode ids are not 0..{len(done) - 1}; not an exploration run")
-    found = 0
     for i in done:  # rebuild the pool exactly as the run had it
         rec = ds.read(i)
         if rec.success:
-            pool, key = _grown(pool, key, i, pool_entry(rec))
-            found += 1
+            pools.add(i, pool_entry(rec))
+    pools.known = len(done)
+    found = len(pools.ids)
     budget, write_seconds, ran = cfg.budget(), 0.0, 0
     causes: dict[str, int] = {}
     phases = dict.fromkeys(PHASES, 0.0)
@@ -173,37 +182,42 @@ def explore(cfg: ExploreConfig, on_round: Callable[[ExploreProgress], None] | No
             on_round(ExploreProgress(next_id, budget, found, cfg.successes, ran, time.perf_counter() - t_start))
 
     report(len(done))
-    rounds = _Rounds(trial_backend(cfg.backend, cfg.trial(), cfg.workers, cfg.ray_address), cfg.batch_size, budget,
-                     cfg.successes)
+    rounds = _Rounds(trial_backend(cfg.backend, cfg.trial(), cfg.workers, cfg.ray_address), pools, cfg.batch_size,
+                     len(done), budget)
     try:
-        next_id = len(done)
-        while found < cfg.successes and next_id < budget:
-            ids = list(range(next_id, min(next_id + cfg.batch_size, budget)))
+        k = len(done) // cfg.batch_size
+        while found < cfg.successes and (ids := rounds.ids(k)):
             keep = []
-            for out in rounds.run(ids, pool, key, found):  # in id order, up to the requested successes
+            for out in rounds.run(k):  # in id order, up to the requested successes
                 keep.append(out.record)
-                for k, v in out.phases.items():
-                    phases[k] += v
+                for name, v in out.phases.items():
+                    phases[name] += v
                 found += out.record.success
+                if found >= cfg.successes:
+                    break
             t = time.perf_counter()
             ds.append(keep, provenance={"asset_manifest_sha256": dcfg.extra["asset_manifest_sha256"],
                                         "round_first_episode": ids[0], "workers": cfg.workers,
                                         "backend": cfg.backend})
             for rec in keep:
                 causes[rec.cause] = causes.get(rec.cause, 0) + 1
-            # Pool entries come from the stored arrays (read back), as a resumed run would see them.
-            for rec in keep:
+            # Pool entries come from the stored arrays (read back), as a resumed run would see them:
+            # the round's block of the three arrays they need, in one read each.
+            block = ds.read_block(ids[0], ids[0] + len(keep), POOL_FIELDS)
+            for j, rec in enumerate(keep):
                 if rec.success:
-                    pool, key = _grown(pool, key, rec.episode_id, pool_entry(ds.read(rec.episode_id)))
+                    pools.add(rec.episode_id, pool_entry(types.SimpleNamespace(**{f: block[f][j] for f in block})))
+            pools.known = ids[0] + len(keep)
             write_seconds += time.perf_counter() - t
             ran += len(keep)
-            next_id = ids[0] + len(keep)
-            report(next_id)
+            report(pools.known)
+            k += 1
+        unused = rounds.cancel()
     finally:
         rounds.backend.close()
     phases["write"] = write_seconds
     return ExploreResult(cfg.dataset, ds.snapshot_id, len(ds), found, ran, time.perf_counter() - t_start,
-                         write_seconds, causes, phases, rounds.backend.workers, rounds.discarded)
+                         write_seconds, causes, phases, rounds.backend.workers, unused)
 
 
 def _grown(pool: list[PartTuple], key: bytes, i: int, entry: PartTuple) -> tuple[list[PartTuple], bytes]:
@@ -216,68 +230,57 @@ def _grown(pool: list[PartTuple], key: bytes, i: int, entry: PartTuple) -> tuple
     return [*pool, entry], h.digest()
 
 
+class Pools:
+    """Algorithm 1's tuple pool T as it grows: the seed demos, then each success in id order.
+    ``before(cutoff)`` is the pool of the successes with ids below ``cutoff`` and its key (every
+    trial below ``cutoff`` must be known: ``known`` is the number of trials recorded so far)."""
+
+    def __init__(self, demos: list[PartTuple]):
+        self.ids: list[int] = []
+        self.versions: list[tuple[list[PartTuple], bytes]] = [(demos, b"")]  # after 0, 1, ... successes
+        self.known = 0
+
+    def add(self, i: int, entry: PartTuple) -> None:
+        if self.ids and i <= self.ids[-1]:
+            raise ValueError(f"pool entries must come in id order: {i} after {self.ids[-1]}")
+        self.ids.append(i)
+        self.versions.append(_grown(*self.versions[-1], i, entry))
+
+    def before(self, cutoff: int) -> tuple[list[PartTuple], bytes]:
+        if cutoff > self.known:
+            raise ValueError(f"the pool before trial {cutoff} is not known yet ({self.known} trials recorded)")
+        return self.versions[bisect.bisect_left(self.ids, cutoff)]
+
+
 class _Rounds:
-    """A round's trials on the backend, with idle workers kept busy.
+    """Rounds of trials on the backend, one round ahead: round k's trials are submitted with the pool
+    before ``(k-1)*batch``, so that while the driver reads and commits round k, round k+1 (whose pool
+    is known by then) keeps the workers busy."""
 
-    Round r+1 samples from the pool as round r leaves it, so a worker that finds nothing left to
-    do in round r (the others finish its last trials) would wait. Instead it starts round r+1's
-    next trial with the pool round r would leave if its unfinished trials all fail (the usual
-    outcome): when round r ends with that very pool (same key), the trial counts as run; otherwise
-    it is run again with the right pool (``discarded`` counts these). Either way every recorded
-    trial ran with the pool the algorithm gives it: the dataset does not depend on this."""
+    def __init__(self, backend, pools: Pools, batch: int, start: int, budget: int):
+        self.backend, self.pools, self.batch, self.start, self.budget = backend, pools, batch, start, budget
+        self.handles: dict[int, list] = {}  # round -> its trials' handles, in id order
 
-    def __init__(self, backend, batch: int, budget: int, wanted: int):
-        self.backend, self.batch, self.budget, self.wanted = backend, batch, budget, wanted
-        self.latest: dict[int, tuple[object, bytes]] = {}  # trial id -> (handle, pool key) of its last submission
-        self.busy: set = set()  # handles not seen done
-        self.discarded = 0
+    def ids(self, k: int) -> list[int]:
+        return list(range(max(k * self.batch, self.start), min((k + 1) * self.batch, self.budget)))
 
-    def run(self, ids: list[int], pool: list[PartTuple], key: bytes, found: int) -> list:
-        for i in ids:
-            self._submit(i, pool, key)
-        while any(self.latest[i][0] in self.busy for i in ids):
-            self.busy.difference_update(self.backend.wait(list(self.busy)))
-            self._speculate(ids, pool, key, found)
-        outputs = []
-        for i in ids:  # stop exactly at the requested number of successes
-            outputs.append(self.backend.result(self.latest.pop(i)[0]))
-            found += outputs[-1].record.success
-            if found >= self.wanted:
-                break
-        for i in ids:
-            self.latest.pop(i, None)
-        return outputs
-
-    def _submit(self, i: int, pool: list[PartTuple], key: bytes) -> None:
-        """Trial i with this pool, unless it was submitted with it already."""
-        if i in self.latest:
-            if self.latest[i][1] == key:
-                return
-            self.discarded += 1  # run with another pool: its result is never read
-        handle = self.backend.submit(i, pool, key)
-        self.latest[i] = (handle, key)
-        self.busy.add(handle)
-
-    def _speculate(self, ids: list[int], pool: list[PartTuple], key: bytes, found: int) -> None:
-        if not self.backend.concurrent:
+    def _submit(self, k: int) -> None:
+        if k in self.handles:
             return
-        idle = self.backend.workers - len(self.busy)
-        nxt = [i for i in range(ids[-1] + 1, min(ids[-1] + 1 + self.batch, self.budget))]
-        if idle <= 0 or not nxt:
-            return
-        for i in ids:  # the next round's pool if every trial still running fails
-            handle = self.latest[i][0]
-            if handle in self.busy:
-                continue
-            record = self.backend.result(handle).record
-            if record.success:
-                found += 1
-                if found >= self.wanted:
-                    return  # the run ends with this round
-                pool, key = _grown(pool, key, i, pool_entry(record))
-        for i in nxt:
-            if idle == 0:
-                break
-            if i not in self.latest or self.latest[i][1] != key:
-                self._submit(i, pool, key)
-                idle -= 1
+        pool, key = self.pools.before(max(0, (k - 1) * self.batch))
+        self.handles[k] = [self.backend.submit(i, pool, key) for i in self.ids(k)]
+
+    def run(self, k: int):
+        """Round k's outputs in id order (a generator: stop reading when the run has its successes)."""
+        self._submit(k)
+        if self.backend.concurrent:  # in-process trials run on submit: only queue what is needed next
+            self._submit(k + 1)
+        for handle in self.handles.pop(k):
+            yield self.backend.result(handle)
+
+    def cancel(self) -> int:
+        """Drop the rounds submitted ahead; returns how many trials they held."""
+        unused = [h for hs in self.handles.values() for h in hs]
+        self.backend.cancel(unused)
+        self.handles.clear()
+        return len(unused)

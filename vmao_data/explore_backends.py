@@ -40,23 +40,23 @@ _WORKER_RUNNER: TrialRunner | None = None
 
 
 class Backend:
-    """Runs trials: ``submit(i, pool, key)`` starts trial i with ``pool`` (``key`` names that pool
-    version) and returns a handle; ``wait(handles)`` blocks until at least one is done and returns
-    the done ones; ``result(handle)`` is its :class:`TrialOutput` (or raises what the trial raised);
+    """Runs trials: ``submit(i, pool, key)`` queues trial i with ``pool`` (``key`` names that pool
+    version) and returns a handle; ``result(handle)`` waits for its :class:`TrialOutput` (or raises
+    what the trial raised); ``cancel(handles)`` drops queued trials whose results are not wanted;
     ``workers`` is how many trials run at once; ``close()`` ends the workers."""
 
     workers = 1
-    concurrent = True  # trials run while the driver waits (so an idle worker can start the next round's)
+    concurrent = True  # trials run while the driver waits (so the next round can be queued ahead)
 
     def submit(self, i: int, pool: list[PartTuple], key) -> object:
         raise NotImplementedError
 
-    def wait(self, handles: list) -> list:
-        done, _ = concurrent.futures.wait(handles, return_when=concurrent.futures.FIRST_COMPLETED)
-        return list(done)
-
     def result(self, handle) -> TrialOutput:
         return handle.result()
+
+    def cancel(self, handles: list) -> None:
+        for handle in handles:
+            handle.cancel()  # a queued future is dropped; a running one finishes and is ignored
 
     def close(self) -> None:
         pass
@@ -145,7 +145,7 @@ class RayCluster(Backend):
         self.remote = ray.remote(num_cpus=1, max_retries=RAY_TASK_RETRIES, retry_exceptions=False,
                                  runtime_env=env)(_ray_trial)
         self.workers = int(ray.cluster_resources().get("CPU", 1))
-        self._pools: dict = {}  # pool key -> object ref (the current and the speculative version)
+        self._pools: dict = {}  # pool key -> object ref (the versions of the rounds in flight)
 
     def submit(self, i, pool, key):
         if key not in self._pools:
@@ -154,10 +154,9 @@ class RayCluster(Backend):
             self._pools[key] = self.ray.put(pool)
         return self.remote.remote(self.trial, i, self._pools[key], self.shipped)
 
-    def wait(self, handles):
-        done, _ = self.ray.wait(handles, num_returns=1)
-        more, _ = self.ray.wait(handles, num_returns=len(handles), timeout=0)
-        return list({*done, *more})
+    def cancel(self, handles):
+        for ref in handles:
+            self.ray.cancel(ref)
 
     def result(self, handle):
         try:

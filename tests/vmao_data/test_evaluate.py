@@ -149,3 +149,33 @@ def pacsv_rows(path):
     import pyarrow.csv as pacsv
 
     return pacsv.read_csv(path).to_pylist()
+
+
+def test_a_failure_after_execution_is_not_retried(catalog_assets, checkpoint, tmp_path, monkeypatch):
+    """Resampling happens only while nothing has moved: a run whose episode executed motion before
+    ending in a planning failure is that run's result (one attempt), while a planning failure
+    before any motion samples again."""
+    import vmao_data.control as control
+    from vmao_data.evaluate import moved_before_failure
+
+    real = control.run_episode
+    calls = []
+
+    def later_group_fails(scene, contacts, cfg, observer=None):
+        # the real episode (its arms move), reported as if its last group found no path afterwards
+        out = real(scene, contacts, cfg, observer)
+        calls.append(moved_before_failure(out))
+        out.cause, out.success = "no_path", False
+        return out
+
+    monkeypatch.setattr(control, "run_episode", later_group_fails)
+    r = evaluate(EvaluateConfig(checkpoint=checkpoint, asset="pliers_b", out=tmp_path / "e", assets_dir=catalog_assets,
+                                runs=1, attempts=3, estimator="oracle", scan_points=N, scan_width=160,
+                                scan_height=120))
+    row = pq.read_table(r.cell_parquet).to_pylist()[0]
+    assert calls == [True] and row["attempts"] == 1 and row["cause"] == "no_path" and r.successes == 0
+
+    class Unplanned:  # an episode that ended before its first arm moved
+        events = [(0.0, "end", "no_path")]
+
+    assert not moved_before_failure(Unplanned())

@@ -142,30 +142,28 @@ def test_shipped_asset_unpacks_as_built_and_is_checked_against_its_manifest(cata
 
 
 class ScriptedBackend:
-    """Two workers; a trial takes ``SLOW`` wait calls if its id is in ``slow``, else one. A trial's
-    record remembers the pool it was given (its length in ``sim_steps``, its key in ``cause``)."""
+    """Trials that run when their result is read. A trial's record remembers the pool it was given
+    (its length in ``sim_steps``, its key in ``cause``); ``log`` is the order of submits and reads."""
 
     concurrent, workers = True, 2
 
-    def __init__(self, successes: set[int], slow: set[int]):
-        self.successes, self.slow, self.submitted, self.clock = successes, slow, [], 0
-        self.running: dict[int, tuple[int, int, int, bytes]] = {}  # handle -> (ends at, trial, pool len, key)
+    def __init__(self, successes: set[int]):
+        self.successes, self.log, self.trials = successes, [], {}
 
     def submit(self, i, pool, key):
-        handle = len(self.submitted)
-        self.submitted.append(i)
-        self.running[handle] = (self.clock + (3 if i in self.slow else 1), i, len(pool), key)
-        return handle
-
-    def wait(self, handles):
-        self.clock += 1
-        return [h for h in handles if self.running[h][0] <= self.clock]
+        self.log.append(("submit", i))
+        self.trials[i] = (len(pool), key)
+        return i
 
     def result(self, handle):
         from vmao_data.trial import TrialOutput
 
-        _, i, n, key = self.running[handle]
-        return TrialOutput(fake_record(i, i in self.successes, n, key.hex()), {})
+        self.log.append(("read", handle))
+        n, key = self.trials[handle]
+        return TrialOutput(fake_record(handle, handle in self.successes, n, key.hex()), {})
+
+    def cancel(self, handles):
+        self.log.append(("cancel", tuple(handles)))
 
 
 def fake_record(i: int, success: bool, pool_size: int, key: str):
@@ -181,26 +179,32 @@ def fake_record(i: int, success: bool, pool_size: int, key: str):
                          sim_steps=pool_size)
 
 
-def test_idle_workers_start_the_next_round_and_trials_with_another_pool_run_again():
-    from vmao_data.explore import _grown, _Rounds, pool_entry
+def test_the_next_round_is_queued_while_one_is_read_and_samples_from_the_pool_two_rounds_back():
+    from vmao_data.explore import Pools, _Rounds, pool_entry
 
     successes = {1, 5, 6}
-    backend = ScriptedBackend(successes, slow={2, 5})
-    rounds = _Rounds(backend, batch=4, budget=12, wanted=99)
-    pool, key, seen = [None], b"", []
-    for start in (0, 4, 8):  # what explore() does between rounds, without a dataset
-        outs = rounds.run(list(range(start, start + 4)), pool, key, found=0)
+    backend = ScriptedBackend(successes)
+    pools = Pools([None])
+    rounds = _Rounds(backend, pools, batch=4, start=0, budget=12)
+    seen = []
+    for k in range(3):  # what explore() does per round, without a dataset
+        outs = list(rounds.run(k))
         seen += outs
         for out in outs:
             if out.record.success:
-                pool, key = _grown(pool, key, out.record.episode_id, pool_entry(out.record))
-    # every trial ran with the pool of its round: the seed pool plus the successes of earlier rounds
-    expected = {i: 1 + sum(1 for s in successes if s < 4 * (i // 4)) for i in range(12)}
+                pools.add(out.record.episode_id, pool_entry(out.record))
+        pools.known = 4 * (k + 1)
+    assert rounds.cancel() == 0 and rounds.ids(3) == []
+    # trial i of round k ran with the seed pool plus the successes of rounds before k-1
+    expected = {i: 1 + sum(1 for s in successes if s < 4 * (i // 4 - 1)) for i in range(12)}
     assert [o.record.episode_id for o in seen] == list(range(12))
     assert {o.record.episode_id: o.record.sim_steps for o in seen} == expected
-    # 4, 5, 6 started while slow trial 2 held round 0 (its pool assumed 2 fails: right, so reused); 8
-    # started while slow trial 5 held round 1 (assumed to fail, but a success): run again
-    assert backend.submitted == [0, 1, 2, 3, 4, 5, 6, 7, 8, 8, 9, 10, 11] and rounds.discarded == 1
+    # round k+1 is queued before round k's first result is read: the workers never wait for a commit
+    log = backend.log
+    for k in range(2):
+        assert log.index(("submit", 4 * (k + 1))) < log.index(("read", 4 * k))
+    with pytest.raises(ValueError, match="not known yet"):
+        Pools([None]).before(4)
 
 
 def explore_for_probe(assets_dir, out) -> str:
