@@ -74,7 +74,8 @@ def set_fingers(m: mujoco.MjModel, data: mujoco.MjData, arm: Arm, ctrl: np.ndarr
     """Finger joints where the arm's position actuators at ``ctrl`` take them (kinematics only)."""
     for act, c in zip(arm.gripper_actuators, ctrl):
         j = m.actuator_trnid[act, 0]
-        data.qpos[m.jnt_qposadr[j]] = np.clip(c, *m.jnt_range[j])
+        lo, hi = m.jnt_range[j]
+        data.qpos[m.jnt_qposadr[j]] = min(max(c, lo), hi)  # np.clip on a scalar costs 20x more
 
 
 def open_for(arm: Arm, width: float, margin: float = 0.02) -> np.ndarray:

@@ -81,5 +81,11 @@ def solve_ik(m: mujoco.MjModel, scratch: mujoco.MjData, arm: Arm, target: np.nda
             mujoco.mju_cholFactor(JJt, 1e-12)
             mujoco.mju_cholSolve(x, JJt, e)
             mujoco.mju_mulMatTVec(dq, J, x)
-            q = np.clip(q + np.clip(dq, -0.3, 0.3), lo, hi)
+            # q = clip(q + clip(dq, -0.3, 0.3), lo, hi), in place: np.clip's call overhead was a
+            # tenth of IK on small vectors (minimum/maximum are the same comparisons, the same bits)
+            np.minimum(dq, 0.3, out=dq)
+            np.maximum(dq, -0.3, out=dq)
+            q += dq
+            np.minimum(q, hi, out=q)
+            np.maximum(q, lo, out=q)
     return None

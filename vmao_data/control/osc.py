@@ -83,7 +83,7 @@ class OperationalSpaceController:
         tau_null = matmul(M, kp_n * (q_posture - d.qpos[arm.qpos]) - self._kd_null * qd)
         tau += matmul(self._eye7 - matmul_t(J.T, Jbar), tau_null)
         tau += d.qfrc_bias[arm.dof]
-        return np.clip(tau, self.lo, self.hi)
+        return np.minimum(np.maximum(tau, self.lo), self.hi)  # np.clip, without its call overhead
 
     def joint_torques(self, d: mujoco.MjData, q_target: np.ndarray, kp: float = 100.0,
                       M_full: np.ndarray | None = None, qd_target: np.ndarray | None = None) -> np.ndarray:
@@ -94,4 +94,4 @@ class OperationalSpaceController:
         qd = d.qvel[arm.dof]
         ed = -qd if qd_target is None else qd_target - qd
         tau = matmul(M, kp * (q_target - d.qpos[arm.qpos]) + 2 * np.sqrt(kp) * ed) + d.qfrc_bias[arm.dof]
-        return np.clip(tau, self.lo, self.hi)
+        return np.minimum(np.maximum(tau, self.lo), self.hi)  # np.clip, without its call overhead
