@@ -110,6 +110,20 @@ def test_a_laptop_episode_pinches_the_overhanging_base_first(catalog_assets):
     np.testing.assert_array_equal(replay(scene, rec), rec.qpos)
 
 
+def test_a_laptop_lowered_for_the_next_grasp_succeeds(catalog_assets):
+    """Sequential laptop_c, seed 1: with the base tilted up, the screen's hand would meet the table
+    or the screen; the first arm lowers the object, the second plans again, grasps and succeeds."""
+    scene = scene_of(catalog_assets, "laptop_c", "sawyer", 1)
+    rec = Recorder()
+    out = run_episode(scene, demo_contacts(scene, 1, "sequential"), EpisodeConfig(order="sequential", seed=1),
+                      observer=rec)
+    assert_reached_by_physics(scene, out)
+    phases = [p for _, p, _ in out.events]
+    assert phases[:5] == ["transit", "approach", "close", "lift", "hold"] and phases[5] == "lower"
+    assert phases.index("lower") < phases.index("transit", 1) and "move" in phases
+    np.testing.assert_array_equal(replay(scene, rec), rec.qpos)
+
+
 def test_a_three_stick_episode_succeeds(catalog_assets):
     scene = scene_of(catalog_assets, "three_sticks", "sawyer", 0, arms=3)
     out = run_episode(scene, demo_contacts(scene, 0, "sequential"), EpisodeConfig(order="sequential", seed=0))

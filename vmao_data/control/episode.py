@@ -28,11 +28,14 @@ from vmao_data.control.grasp import ContactTuple
 from vmao_data.control.grasp_planning import GraspPlanner
 from vmao_data.control.grasping import execute_grasps
 from vmao_data.control.linalg import angle_between, norm, segment_distance
-from vmao_data.control.moving import move_to_goal
+from vmao_data.control.moving import lower_held, move_to_goal
 from vmao_data.control.sim import EpisodeSim
 
 ENOUGH_ROOM = 0.05  # m between hand footprints beyond which more room is no better
 OFF_CENTRE_SLACK = 0.05  # m: demo tuples this much further from the centre of mass are as good
+# When a later group finds no usable grasp with the object where the lift left it: lower the
+# object by these fractions of the remaining way back (half, then all of it) and plan again.
+LOWER_FRACTIONS = (0.5, 1.0)
 
 
 def object_com(scene, d) -> np.ndarray:
@@ -91,7 +94,7 @@ def run_episode(scene, contacts: list[ContactTuple], cfg: EpisodeConfig, observe
         sim.run_for(cfg.settle_seconds)
         for i, group in enumerate(groups):
             later = [k for g in groups[i + 1:] for k in g]
-            execute_grasps(sim, group, contacts, upcoming=later)
+            grasp_with_lowering(sim, group, contacts, later)
             move_to_goal(sim, lift_only=bool(later))
         for _ in range(cfg.corrections):
             # Closed loop on the object: OCAO again from the measured state, without the lift, while
@@ -115,6 +118,21 @@ def run_episode(scene, contacts: list[ContactTuple], cfg: EpisodeConfig, observe
         sim_seconds=float(sim.d.time), plan_seconds=sim.plan_seconds, wall_seconds=time.perf_counter() - t0,
         tolerances={"pos_m": cfg.pos_tol, "rot_deg": cfg.rot_tol_deg, "joint_deg": cfg.joint_tol_deg},
         trajectory=sim.trajectory, events=sim.events, failure_contacts=failure_contacts)
+
+
+def grasp_with_lowering(sim: EpisodeSim, group: list[int], contacts: list[ContactTuple], later: list[int]) -> None:
+    """``execute_grasps``; where its planning fails (``no_path``, ``ik_failed``: raised before
+    the group moves) with the object lifted by an earlier group, lower it (``LOWER_FRACTIONS``)
+    and plan again. The failure of the last try is the episode's."""
+    for fraction in (None, *LOWER_FRACTIONS):
+        if fraction is not None:
+            lower_held(sim, fraction)
+        try:
+            execute_grasps(sim, group, contacts, upcoming=later)
+            return
+        except EpisodeFailure as f:
+            if f.cause not in ("no_path", "ik_failed") or sim.lift_start is None or fraction == LOWER_FRACTIONS[-1]:
+                raise
 
 
 def assign_arms(scene, part_contacts: list[ContactTuple]) -> list[ContactTuple]:

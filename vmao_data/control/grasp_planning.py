@@ -306,6 +306,17 @@ class GraspPlanner:
             if not opts[k]:
                 return False
         future = self._look_ahead(group, contacts, upcoming)
+        if future is None:
+            # No look ahead at the lifted object (a heavy one is tilted, not lifted): at least the
+            # upcoming arms must have a usable grasp as the object rests now (a laptop's screen
+            # pinched where the next hand meets the table is no better lowered back down).
+            for j in upcoming:
+                c = contacts[j]
+                key = (j, c.part, tuple(np.round(c.finger1, 6)), tuple(np.round(c.finger2, 6)))
+                if key not in cache:
+                    cache[key] = self.options(j, c, {})[0]
+                if not cache[key]:
+                    return False
         return self._choose(group, opts, [], future, require_future=True) is not None
 
     def _held_option(self, j: int) -> GraspOption:

@@ -29,13 +29,14 @@ def lift_towards_goal(sim: EpisodeSim, root_now: np.ndarray, lift_height: float)
 
 
 def intermediate_lift(sim: EpisodeSim, group: list[int]) -> np.ndarray | None:
-    """[4, 4] the straight lift a group that grasps the root part will make before the next group
-    grasps (``lift_only`` move), or None when it will tilt the object instead or not lift it."""
-    if 0 not in {c for c in range(len(sim.scene.part_names))} or sim.cfg.lift_height <= 0:
+    """[4, 4] the straight lift a group will make before the next group grasps (``lift_only``
+    move): up to the goal height while the object rests on the table, none once an earlier group
+    has lifted it; None when it will tilt the object instead, or lifts are off."""
+    if sim.cfg.lift_height <= 0:
         return None
     root_now = sim.part_poses()[0]
     if not sim.part_on_table(0):
-        return None
+        return np.eye(4)  # lifted by an earlier group already: a later group's lift-only move stays put
     com, mass = sim.object_com()
     # The group's grasps are not made yet: their contacts' side of the object is what is lifted; a
     # heavy object (laptop) will be tilted, which this look ahead does not predict.
@@ -110,6 +111,7 @@ def move_to_goal(sim: EpisodeSim, lift_height: float | None = None, phase: str =
     lift[2, 3] = lift_height if root in held_parts else 0.0
     waypoints = [root_now, matmul(lift, root_now), matmul(lift, root_goal), root_goal]
     if lift_only and root in held_parts and lift_height > 0:
+        sim.lift_start = root_now.copy()
         waypoints[1] = matmul(lift_motion(sim, lift_towards_goal(sim, root_now, lift_height), lift_height), root_now)
     # The goal must be reachable with the grasps held: IK for every gripper's final target.
     G_final = part_transforms(names[root], root_now, root_goal, axes, deltas)
@@ -148,3 +150,27 @@ def move_to_goal(sim: EpisodeSim, lift_height: float | None = None, phase: str =
             sim.step(1)
     sim.mark("hold")
     sim.run_for(cfg.hold_seconds)
+
+
+def lower_held(sim: EpisodeSim, fraction: float) -> None:
+    """Take the held root part ``fraction`` of the way from where it is back to where its lift-only
+    move began (``sim.lift_start``), then hold. In sequential order, when the next group finds no
+    usable grasp on what hangs from the lifted part (its hand would meet the table or the part: a
+    laptop tilted back swings its screen away from the arms), the first group lowers the object and
+    the next group plans again — a move, like the lift, on OCAO's targets for the root's motion."""
+    names = list(sim.scene.part_names)
+    root_now = sim.part_poses()[0]
+    target = interpolate_pose(root_now, sim.lift_start, fraction)
+    grip_now = {k: sim.targets[k].copy() for k in sim.held}
+    sim.rewatch_slip()
+    sim.mark("lower", ",".join(f"arm{k}" for k in sim.held))
+    dist = norm(target[:3, 3] - root_now[:3, 3])
+    seconds = max(dist / sim.cfg.move_speed, angle_between(target[:3, :3], root_now[:3, :3]) / sim.cfg.rot_speed, 0.2)
+    n = int(np.ceil(seconds / sim.dt))
+    for i in range(1, n + 1):
+        G = part_transforms(names[0], root_now, interpolate_pose(root_now, target, i / n), [], [])
+        for k, part in sim.held.items():
+            sim.targets[k] = matmul(G.get(names[part], G[names[0]]), grip_now[k])
+        sim.step(1)
+    sim.mark("hold")
+    sim.run_for(sim.cfg.hold_seconds)

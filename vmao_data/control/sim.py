@@ -43,6 +43,7 @@ class EpisodeSim:
         self.held: dict[int, int] = {}  # arm -> part it holds
         self.final_posture: dict[int, np.ndarray] = {}  # arm -> planned joint values with the goal reached
         self.lift_posture: dict[int, np.ndarray] = {}  # arm -> planned joint values once lifted (sequential)
+        self.lift_start: np.ndarray | None = None  # [4, 4] the root's pose where a lift-only move began
         self.targets = [site_pose(self.d, a.site) for a in self.arms]
         self.posture = [a.home.copy() for a in self.arms]
         # Transit along a planned joint path tracks the joints (the path is what was checked for
