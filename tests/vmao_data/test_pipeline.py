@@ -287,3 +287,26 @@ def test_every_shipped_pipeline_file_is_valid():
             sticks = "three_sticks" in f.name
             assert orders == ({"sequential", "sequential-parallel", "parallel"} if sticks else {"sequential", "parallel"})
             assert {s["model"] for s in stages if s["kind"] == "train"} == {"cvae", "top1"}
+            # each order is explored in that order: an evaluation's checkpoint was trained on the
+            # last frozen dataset before it, explored in the order it evaluates, by both methods
+            explored, trained = None, []
+            for s in stages:
+                if s["kind"] == "explore":
+                    explored, trained = s["order"], []
+                elif s["kind"] == "train":
+                    trained.append(s["model"])
+                elif s["kind"] == "evaluate":
+                    assert s["order"] == explored, (f.name, s["order"], explored)
+            assert trained == ["cvae", "top1"]
+
+
+def test_paper_pipelines_are_what_their_generator_writes():
+    sys.path.insert(0, str(REPO / "scripts"))
+    try:
+        import paper_pipelines
+    finally:
+        sys.path.remove(str(REPO / "scripts"))
+    for robot in ("sawyer", "panda"):
+        for asset in ("pliers_a", "pliers_b", "pliers_c", "laptop_a", "laptop_b", "laptop_c", "three_sticks"):
+            shipped = (REPO / "pipelines" / "paper" / f"{robot}_{asset}.toml").read_text()
+            assert shipped == paper_pipelines.pipeline(robot, asset), f"{robot}_{asset}.toml: run scripts/paper_pipelines.py"
