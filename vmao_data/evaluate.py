@@ -81,7 +81,7 @@ def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tup
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
-MOTION_PHASES = ("transit", "approach", "close", "lift", "lower", "move", "correction", "hold")
+MOTION_PHASES = ("transit", "approach", "close", "lift", "raise", "lower", "move", "correction", "hold")
 
 
 def moved_before_failure(outcome) -> bool:

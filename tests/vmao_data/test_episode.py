@@ -110,17 +110,26 @@ def test_a_laptop_episode_pinches_the_overhanging_base_first(catalog_assets):
     np.testing.assert_array_equal(replay(scene, rec), rec.qpos)
 
 
-def test_a_laptop_lowered_for_the_next_grasp_succeeds(catalog_assets):
-    """Sequential laptop_c, seed 1: with the base tilted up, the screen's hand would meet the table
-    or the screen; the first arm lowers the object, the second plans again, grasps and succeeds."""
-    scene = scene_of(catalog_assets, "laptop_c", "sawyer", 1)
+@pytest.mark.parametrize("asset,robot,seed,phase", [
+    # laptop_c / Sawyer, seed 1: with the base tilted up, the screen's hand would meet the table or
+    # the screen; the first arm lowers the object.
+    ("laptop_c", "sawyer", 1, "lower"),
+    # pliers_b / Panda, seed 4: at the lift's height every pre-grasp of the second hand meets the
+    # first (21 cm wide hands on neighbouring handles); the first arm raises the pliers, which hang free.
+    ("pliers_b", "panda", 4, "raise"),
+])
+def test_a_later_grasp_planned_again_after_moving_the_object_succeeds(catalog_assets, asset, robot, seed, phase):
+    """Sequential: the second group finds no usable grasp where the lift left the object; the first
+    arm moves it (``phase``), the second plans again, grasps and the episode succeeds."""
+    scene = scene_of(catalog_assets, asset, robot, seed)
     rec = Recorder()
-    out = run_episode(scene, demo_contacts(scene, 1, "sequential"), EpisodeConfig(order="sequential", seed=1),
+    out = run_episode(scene, demo_contacts(scene, seed, "sequential"), EpisodeConfig(order="sequential", seed=seed),
                       observer=rec)
     assert_reached_by_physics(scene, out)
     phases = [p for _, p, _ in out.events]
-    assert phases[:5] == ["transit", "approach", "close", "lift", "hold"] and phases[5] == "lower"
-    assert phases.index("lower") < phases.index("transit", 1) and "move" in phases
+    assert phases[:6] == ["transit", "approach", "close", "lift", "hold", phase]
+    assert ("lower" in phases) == (phase == "lower")  # a raise that lets the next group plan ends the moving
+    assert phases.index(phase) < phases.index("transit", 1) and "move" in phases
     np.testing.assert_array_equal(replay(scene, rec), rec.qpos)
 
 

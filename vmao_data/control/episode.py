@@ -28,13 +28,15 @@ from vmao_data.control.grasp import ContactTuple
 from vmao_data.control.grasp_planning import GraspPlanner
 from vmao_data.control.grasping import execute_grasps
 from vmao_data.control.linalg import angle_between, norm, segment_distance
-from vmao_data.control.moving import lower_held, move_to_goal
+from vmao_data.control.moving import hangs_free, lower_held, move_to_goal, raise_held
 from vmao_data.control.sim import EpisodeSim
 
 ENOUGH_ROOM = 0.05  # m between hand footprints beyond which more room is no better
 OFF_CENTRE_SLACK = 0.05  # m: demo tuples this much further from the centre of mass are as good
-# When a later group finds no usable grasp with the object where the lift left it: lower the
-# object by these fractions of the remaining way back (half, then all of it) and plan again.
+# When a later group finds no usable grasp with the object where the lift left it: raise the object
+# by RAISE_HEIGHT (m) when it hangs free, then lower it by these fractions of the way from the lift's
+# end back to where it began (half, then all of it), planning again after each.
+RAISE_HEIGHT = 0.10
 LOWER_FRACTIONS = (0.5, 1.0)
 
 
@@ -94,7 +96,7 @@ def run_episode(scene, contacts: list[ContactTuple], cfg: EpisodeConfig, observe
         sim.run_for(cfg.settle_seconds)
         for i, group in enumerate(groups):
             later = [k for g in groups[i + 1:] for k in g]
-            grasp_with_lowering(sim, group, contacts, later)
+            grasp_with_repositioning(sim, group, contacts, later)
             move_to_goal(sim, lift_only=bool(later))
         for _ in range(cfg.corrections):
             # Closed loop on the object: OCAO again from the measured state, without the lift, while
@@ -120,18 +122,33 @@ def run_episode(scene, contacts: list[ContactTuple], cfg: EpisodeConfig, observe
         trajectory=sim.trajectory, events=sim.events, failure_contacts=failure_contacts)
 
 
-def grasp_with_lowering(sim: EpisodeSim, group: list[int], contacts: list[ContactTuple], later: list[int]) -> None:
+def grasp_with_repositioning(sim: EpisodeSim, group: list[int], contacts: list[ContactTuple],
+                             later: list[int]) -> None:
     """``execute_grasps``; where its planning fails (``no_path``, ``ik_failed``: raised before
-    the group moves) with the object lifted by an earlier group, lower it (``LOWER_FRACTIONS``)
-    and plan again. The failure of the last try is the episode's."""
-    for fraction in (None, *LOWER_FRACTIONS):
-        if fraction is not None:
-            lower_held(sim, fraction)
+    the group moves) with the object lifted by an earlier group, move the object and plan again:
+    up by ``RAISE_HEIGHT`` when it hangs free (the next hand comes in under or beside it), then
+    down (``LOWER_FRACTIONS``). The failure of the last try is the episode's.
+
+    Raising comes only after a failed try at the lift's height: on the paper profile, Panda,
+    sequential, seeds 0-19, it took pliers_a / pliers_b / pliers_c / 100144 / 100182 from
+    14 / 10 / 13 / 14 / 13 to 15 / 14 / 17 / 13 / 15 of 20, while lifting every object 0.1 m
+    higher before the next group plans lost seeds 0-9 of 100182 (7 -> 1 of 10)."""
+    steps: list = [None]
+    if sim.lift_start is not None and RAISE_HEIGHT > 0 and hangs_free(sim):
+        steps.append("raise")
+    steps += list(LOWER_FRACTIONS)
+    lifted = None  # the root's pose where the lift ended, the start of the lowering
+    for step in steps:
+        if step == "raise":
+            lifted = sim.part_poses()[0]
+            raise_held(sim, RAISE_HEIGHT)
+        elif step is not None:
+            lower_held(sim, step, start=lifted)
         try:
             execute_grasps(sim, group, contacts, upcoming=later)
             return
         except EpisodeFailure as f:
-            if f.cause not in ("no_path", "ik_failed") or sim.lift_start is None or fraction == LOWER_FRACTIONS[-1]:
+            if f.cause not in ("no_path", "ik_failed") or sim.lift_start is None or step == steps[-1]:
                 raise
 
 

@@ -152,18 +152,42 @@ def move_to_goal(sim: EpisodeSim, lift_height: float | None = None, phase: str =
     sim.run_for(cfg.hold_seconds)
 
 
-def lower_held(sim: EpisodeSim, fraction: float) -> None:
-    """Take the held root part ``fraction`` of the way from where it is back to where its lift-only
-    move began (``sim.lift_start``), then hold. In sequential order, when the next group finds no
-    usable grasp on what hangs from the lifted part (its hand would meet the table or the part: a
-    laptop tilted back swings its screen away from the arms), the first group lowers the object and
-    the next group plans again — a move, like the lift, on OCAO's targets for the root's motion."""
+def lower_held(sim: EpisodeSim, fraction: float, start: np.ndarray | None = None) -> None:
+    """Take the held root part ``fraction`` of the way from ``start`` (default: where it is) back to
+    where its lift-only move began (``sim.lift_start``), then hold. In sequential order, when the
+    next group finds no usable grasp on what hangs from the lifted part (its hand would meet the
+    table or the part: a laptop tilted back swings its screen away from the arms), the first group
+    lowers the object and the next group plans again — a move, like the lift, on OCAO's targets
+    for the root's motion."""
+    root_now = sim.part_poses()[0]
+    start = root_now if start is None else start
+    _reposition_held(sim, interpolate_pose(start, sim.lift_start, fraction), "lower")
+
+
+def hangs_free(sim: EpisodeSim, clearance: float = 0.01) -> bool:
+    """Whether the whole object is off the table by ``clearance`` (lifted straight, not tilted)."""
+    v = sim.hull_vertices()
+    return len(v) > 0 and float(v[:, 2].min()) > sim.scene.table_top_z + clearance
+
+
+def raise_held(sim: EpisodeSim, height: float) -> None:
+    """Lift the held root part (and what hangs from it) ``height`` straight up, then hold: room
+    under the object for the next hand to come in from below or from the side, where the hands
+    would meet above it (two Panda hands, 21 cm wide along the closing axes, on neighbouring
+    plier handles)."""
+    target = sim.part_poses()[0].copy()
+    target[2, 3] += height
+    _reposition_held(sim, target, "raise")
+
+
+def _reposition_held(sim: EpisodeSim, target: np.ndarray, phase: str) -> None:
+    """Move the held root part from where it is to ``target`` [4, 4] (a straight interpolation of
+    OCAO's targets for the root's motion), then hold for ``hold_seconds``."""
     names = list(sim.scene.part_names)
     root_now = sim.part_poses()[0]
-    target = interpolate_pose(root_now, sim.lift_start, fraction)
     grip_now = {k: sim.targets[k].copy() for k in sim.held}
     sim.rewatch_slip()
-    sim.mark("lower", ",".join(f"arm{k}" for k in sim.held))
+    sim.mark(phase, ",".join(f"arm{k}" for k in sim.held))
     dist = norm(target[:3, 3] - root_now[:3, 3])
     seconds = max(dist / sim.cfg.move_speed, angle_between(target[:3, :3], root_now[:3, :3]) / sim.cfg.rot_speed, 0.2)
     n = int(np.ceil(seconds / sim.dt))
