@@ -37,3 +37,29 @@ def test_rrt_connect_gives_up_when_goal_is_enclosed():
     path = rrt_connect(np.array([-0.5, -0.5]), np.array([0.5, 0.5]), boxed, np.array([-1.0, -1.0]),
                        np.array([1.0, 1.0]), np.random.default_rng(0), step=0.1, resolution=0.01, max_iters=200)
     assert path is None
+
+
+def test_timed_path_waits_for_the_slowest_joint():
+    from vmao_data.control.sim import timed_path
+
+    path = [np.zeros(7), np.r_[0.5, 0, 0, 0, 0.3, 0, 0], np.r_[0.5, 0, 0, 0, 0.3, 0, 0.6]]
+    times, qs = timed_path(path, 1.0)
+    np.testing.assert_allclose(times, [0.0, 0.5, 1.1])  # the fastest joint at 1 rad/s
+    scale = np.r_[1, 1, 1, 1, 0.6, 0.6, 0.6]
+    times, qs = timed_path(path, 1.0 * scale)
+    np.testing.assert_allclose(times, [0.0, 0.5, 1.5])  # joint 7 moves 0.6 rad at 0.6 rad/s
+    np.testing.assert_array_equal(qs, np.asarray(path))
+
+
+def test_weak_joints_move_slower(catalog_assets):
+    """Sawyer's 9 N m wrist joints follow paths at 0.6 of the arm speed, its other joints and
+    Panda's (12 N m wrist: 0.8) at the arm speed or near it."""
+    from pathlib import Path
+
+    from vmao_data.control.arms import control_arms
+    from vmao_data.scene import SceneConfig, build_scene
+
+    for robot, expected in (("sawyer", [1, 1, 1, 1, 0.6, 0.6, 0.6]), ("panda", [1, 1, 1, 1, 1, 0.8, 0.8])):
+        scene = build_scene(SceneConfig(asset="pliers_a", assets_dir=Path(catalog_assets), robot=robot, seed=0))
+        for arm in control_arms(scene):
+            np.testing.assert_allclose(arm.speed_scale, expected)

@@ -14,6 +14,11 @@ import numpy as np
 
 # robosuite's format_action: which end of each finger actuator's ctrlrange closes the gripper.
 GRIPPER_CLOSE_END = {"RethinkGripper": (1, 0), "PandaGripper": (0, 1)}
+# Joint paths are timed so that a joint whose actuator gives less than this torque (N m) moves
+# proportionally slower than the configured arm speed. Both robots' joints carry 0.7-5 kg m^2 of
+# rotor armature; at 1 rad/s Sawyer's 9 N m wrist could not turn at the path's corners and lagged
+# its path by 0.05-0.13 rad in transit, which brought its hand onto the other arm's pedestal.
+FULL_SPEED_TORQUE = 15.0
 
 
 @dataclasses.dataclass
@@ -38,6 +43,7 @@ class Arm:
     pad_offset: float = 0.0  # m from the grip site back to the pads' centre, along the approach axis
     tip_reach: float = 0.0  # m the finger geoms reach beyond the grip site along the approach axis
     opening: tuple[float, float] = (0.0, 0.08)  # pad separation (m) fully closed, fully open
+    speed_scale: np.ndarray = dataclasses.field(default_factory=lambda: np.ones(7))  # [7] of the arm speed, per joint
 
 
 def control_arms(scene) -> list[Arm]:
@@ -66,6 +72,7 @@ def control_arms(scene) -> list[Arm]:
         arm.pad_offset = _pad_offset(m, d, arm)
         arm.tip_reach = _tip_reach(m, d, arm)
         arm.opening = _opening_range(m, d, arm)
+        arm.speed_scale = np.minimum(1.0, m.actuator_ctrlrange[arm.actuators, 1] / FULL_SPEED_TORQUE)
         out.append(arm)
     return out
 

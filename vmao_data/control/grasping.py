@@ -28,7 +28,7 @@ def execute_grasps(sim: EpisodeSim, group: list[int], contacts: list[ContactTupl
     for k in group:  # one arm after the other, in planning order
         sim.mark("transit", f"arm{k}")
         sim.grip[k] = plans[k].grip
-        sim.follow_joint_path(k, *timed_path(plans[k].path, cfg.arm_speed))
+        sim.follow_joint_path(k, *timed_path(plans[k].path, cfg.arm_speed * sim.arms[k].speed_scale))
         sim.targets[k] = matmul(sim.part_poses()[plans[k].part], plans[k].pre_in_part)
         sim.converge([k])
     sim.mark("approach", ",".join(f"arm{k}" for k in group))

@@ -195,10 +195,11 @@ class EpisodeSim:
         return self.d.subtree_com[root].copy(), float(self.m.body_subtreemass[root])
 
 
-def timed_path(path: list[np.ndarray], speed: float) -> tuple[np.ndarray, np.ndarray]:
-    """(times [T], configurations [T, 7]) along a joint path at ``speed`` rad/s on the fastest joint."""
+def timed_path(path: list[np.ndarray], speed: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(times [T], configurations [T, 7]) along a joint path, each segment as fast as the slowest
+    joint allows at ``speed`` rad/s (a scalar, or [7] per joint)."""
     qs = np.asarray(path)
-    seg = np.abs(np.diff(qs, axis=0)).max(axis=1) / speed if len(qs) > 1 else np.zeros(0)
+    seg = (np.abs(np.diff(qs, axis=0)) / speed).max(axis=1) if len(qs) > 1 else np.zeros(0)
     return np.concatenate([[0.0], np.cumsum(np.maximum(seg, 1e-3))]), qs
 
 
