@@ -301,6 +301,14 @@ def seed_pairs(category: str, mesh: trimesh.Trimesh, points: np.ndarray, normals
     return np.zeros((0, 2, 3)), preferred
 
 
+def grasp_width_of(asset: dict) -> tuple[float, float]:
+    """(min, max) finger separation (m) of an asset's seed demos, from its ``asset.json``
+    (``affordance.grasp_width``, recorded where the category's rule sets one; the legacy range
+    otherwise): the widths a sampled contact tuple must keep to be graspable."""
+    w = asset.get("affordance", {}).get("grasp_width")
+    return (LEGACY_GRASP.min, LEGACY_GRASP.max) if w is None else (float(w[0]), float(w[1]))
+
+
 def demo_pairs(category: str, pairs: np.ndarray, anchor: np.ndarray | None, axis: np.ndarray | None,
                root: bool = False) -> np.ndarray:
     """The antipodal pairs [K, 2, 3] a category's seed demos are drawn from: those whose midpoint

@@ -2,7 +2,8 @@
 
 ``evaluate(EvaluateConfig) -> EvaluateResult``. For each seeded run r: build the scene (seed from
 ``(seed, r)``), scan it, estimate the part poses from the scan (ICP, or the oracle), sample contact
-tuples for each part from the model (inside that part's affordance region of the scan), convert
+tuples for each part from the model (inside that part's affordance region of the scan, two points
+the gripper can close on: the width range of the asset's seed demos), convert
 them into the part frames with the *estimated* poses, and execute; a run whose first grasp cannot
 be planned (IK failed or no path, before any arm moved) samples again, up to ``attempts``; a
 planning failure of a later group, after the first has grasped and moved, ends the run as a failure. Every number in the table comes
@@ -122,14 +123,18 @@ def _run_one(cfg: EvaluateConfig, r: int, cell_dir: Path) -> dict:
     rgb = rgb_to_float(scan.rgb)
     from vmao_model.sampling import sample_contact_tuples
 
-    # Per part: K tuples inside that part's affordance region, one set of draws per run.
+    # Per part: K tuples inside that part's affordance region, each a pair of points the gripper
+    # can close on (the seed demos' width range), one set of draws per run.
+    from vmao_data.affordance import grasp_width_of
+
+    width = grasp_width_of(scene.asset)
     per_part = []
     gen = torch.Generator().manual_seed(seed)
     for i, name in enumerate(scene.part_names):
         mask = torch.as_tensor(scan.affordance & (scan.part == i))
         if not bool(mask.any()):
             raise VmaoError(f"run {r}: part {name!r} has no affordance points in the scan")
-        idx, pts = sample_contact_tuples(model, xyz, rgb, mask, cfg.attempts, generator=gen)
+        idx, pts = sample_contact_tuples(model, xyz, rgb, mask, cfg.attempts, generator=gen, width=width)
         per_part.append((idx.numpy(), pts.numpy()))
     # The probability map to audit: the CVAE at the prior mean z = 0, or Top-1's prediction. [N, 2]
     with torch.no_grad():

@@ -6,7 +6,11 @@ framework will iteratively sample contact point distributions ... multiple times
 - :class:`~vmao_model.cvae.ContactCVAE`: K latent codes ``z ~ N(0, I)``, one decoded map each;
   per map and finger, the most probable point inside the affordance region. Rows can repeat
   when two codes decode to the same argmax, and the two fingers of a row are chosen
-  independently, as in the paper.
+  independently, as in the paper — unless ``width`` is given (both models): then each row is
+  the most probable pair of *different* points whose distance the gripper can close on (among
+  the ``WIDTH_CANDIDATES`` most probable points of each finger). A map whose two fingers peak
+  on the same point (an undertrained model's usual output) otherwise gives a zero-width grasp
+  that no planner can realise.
 - :class:`~vmao_model.cvae.Top1Baseline`: one deterministic map. Returning K copies of its
   argmax would give a planner nothing to retry with, so it returns the K best *distinct*
   pairs ``(i, j)``, ``i != j``, ranked by ``log p1(i) + log p2(j)`` (independent fingers). Row 0
@@ -20,6 +24,8 @@ import torch
 import torch.nn.functional as F
 
 from .cvae import ContactCVAE, Level, Top1Baseline
+
+WIDTH_CANDIDATES = 64  # most probable points per finger among which a pair of feasible width is sought
 
 
 def _check(xyz: torch.Tensor, rgb: torch.Tensor, mask: torch.Tensor, k: int) -> None:
@@ -57,6 +63,31 @@ def best_distinct_pairs(logits: torch.Tensor, mask: torch.Tensor, k: int) -> tor
     return torch.stack([i1[flat // c], i2[flat % c]], dim=-1)
 
 
+def best_pairs_within(logits: torch.Tensor, xyz: torch.Tensor, width: tuple[float, float], k: int = 1,
+                      candidates: int = WIDTH_CANDIDATES) -> torch.Tensor:
+    """Per map, the ``k`` most probable pairs of distinct points at a distance within ``width``
+    (m): ``logits [B, N, 2]`` (masked points at -inf), ``xyz [N, 3]`` -> ``[B, k, 2]``. Pairs are
+    sought among each finger's ``candidates`` most probable points; where fewer than ``k`` such
+    pairs exist there, the rest are the best pairs regardless of width (the planner then refuses
+    them, as it would have)."""
+    lo, hi = width
+    c = min(max(candidates, k + 1), logits.shape[1])
+    score = F.logsigmoid(logits.float())
+    v1, i1 = score[..., 0].topk(c, dim=1)  # [B, c]
+    v2, i2 = score[..., 1].topk(c, dim=1)
+    dist = (xyz[i1].unsqueeze(2) - xyz[i2].unsqueeze(1)).norm(dim=-1)  # [B, c, c]
+    distinct = i1.unsqueeze(2) != i2.unsqueeze(1)
+    ok = distinct & (dist >= lo) & (dist <= hi)
+    total = v1.unsqueeze(2) + v2.unsqueeze(1)
+    # feasible pairs first (ranked by probability), then the others: a finite offset keeps the order
+    rank = torch.where(ok, total, total - 1e4).masked_fill(~distinct | ~torch.isfinite(total), float("-inf"))
+    top = rank.flatten(1).topk(k, dim=1)  # [B, k]
+    if not bool(torch.isfinite(top.values).all()):
+        raise ValueError(f"best_pairs_within: fewer than {k} distinct finger pairs inside the affordance region")
+    flat = top.indices
+    return torch.stack([i1.gather(1, flat // c), i2.gather(1, flat % c)], dim=-1)
+
+
 @torch.no_grad()
 def sample_contact_tuples(
     model: ContactCVAE | Top1Baseline,
@@ -66,6 +97,7 @@ def sample_contact_tuples(
     k: int,
     generator: torch.Generator | None = None,
     decode_batch: int = 8,
+    width: tuple[float, float] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """K contact tuples for one scene.
 
@@ -73,7 +105,9 @@ def sample_contact_tuples(
     into the scan) and ``points [K, 2, 3]`` (``xyz[indices]``), on ``xyz``'s device. Every
     index lies inside the mask. The model runs in eval mode (restored afterwards); the CVAE
     encodes the scene once and decodes ``decode_batch`` latent codes at a time. ``generator``
-    draws the CVAE's codes (unused for Top-1).
+    draws the CVAE's codes (unused for Top-1). ``width`` (min, max) m: each row is the most
+    probable pair the gripper can close on (:func:`best_pairs_within`; Top-1: its k best);
+    None: the two fingers' argmax (CVAE), the k best distinct pairs (Top-1).
     """
     if not isinstance(model, (ContactCVAE, Top1Baseline)):
         raise TypeError(f"sample_contact_tuples: expected ContactCVAE or Top1Baseline, got {type(model).__name__}")
@@ -90,7 +124,12 @@ def sample_contact_tuples(
         geometry = model.geometry(xyz_b)  # once per scene, for every code
         levels = model.encode(xyz_b, rgb_b, geometry)
         if isinstance(model, Top1Baseline):
-            indices = best_distinct_pairs(model.decoder(levels, None, geometry.up)[0], mask_d, k)
+            logits = model.decoder(levels, None, geometry.up)[0]
+            if width is None:
+                indices = best_distinct_pairs(logits, mask_d, k)
+            else:
+                logits = logits.masked_fill(~mask_d.view(-1, 1), float("-inf"))
+                indices = best_pairs_within(logits[None], xyz_b[0], width, k)[0]
         else:
             z = model.sample_z(k, generator)
             chunks = []
@@ -99,7 +138,10 @@ def sample_contact_tuples(
                 levels_b = [Level(l.xyz.expand(b, -1, -1), l.features.expand(b, -1, -1)) for l in levels]
                 logits = model.decoder(levels_b, zc, geometry.expand(b).up)
                 logits = logits.masked_fill(~mask_d.view(1, -1, 1), float("-inf"))
-                chunks.append(logits.argmax(dim=1))  # [b, 2]
+                if width is None:
+                    chunks.append(logits.argmax(dim=1))  # [b, 2]
+                else:
+                    chunks.append(best_pairs_within(logits, xyz_b[0], width)[:, 0])
             indices = torch.cat(chunks)
     finally:
         model.train(was_training)

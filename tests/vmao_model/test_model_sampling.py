@@ -100,3 +100,38 @@ def test_cuda_model_with_cpu_inputs(tiny_config, scene):
     model = ContactCVAE(tiny_config).cuda()
     idx, pts = sample_contact_tuples(model, xyz, rgb, mask, k=4, generator=torch.Generator().manual_seed(0))
     assert idx.device.type == "cpu" and mask[idx].all() and torch.equal(pts, xyz[idx])
+
+
+def test_best_pairs_within_brute_force():
+    """Feasible widths first, by probability; then the rest; never a point with itself."""
+    from vmao_model.sampling import best_pairs_within
+
+    torch.manual_seed(0)
+    xyz = torch.rand(12, 3) * 0.1
+    logits = torch.randn(1, 12, 2)
+    logits[0, 3] = 5.0  # both fingers' argmax on one point: a zero-width grasp without the width rule
+    logits[0, [0, 7]] = float("-inf")  # outside the mask
+    width = (0.02, 0.06)
+    pairs = best_pairs_within(logits, xyz, width, k=6, candidates=12)[0]
+    score = torch.nn.functional.logsigmoid(logits[0])
+    allowed = [(i, j) for i, j in itertools.permutations(range(12), 2) if i not in (0, 7) and j not in (0, 7)]
+
+    def key(p):
+        d = (xyz[p[0]] - xyz[p[1]]).norm().item()
+        return (not (width[0] <= d <= width[1]), -(score[p[0], 0] + score[p[1], 1]).item())
+
+    assert [tuple(p) for p in pairs.tolist()] == sorted(allowed, key=key)[:6]
+    with pytest.raises(ValueError, match="distinct finger pairs"):
+        best_pairs_within(logits[:, :2], xyz[:2], width, k=3)
+
+
+def test_cvae_and_top1_with_a_width_close_on_feasible_pairs(tiny_config, scene):
+    xyz, rgb, mask = scene
+    torch.manual_seed(0)
+    width = (0.01, 0.05)
+    for model in (ContactCVAE(tiny_config), Top1Baseline(tiny_config)):
+        idx, pts = sample_contact_tuples(model, xyz, rgb, mask, k=6, generator=torch.Generator().manual_seed(2),
+                                         width=width)
+        d = (pts[:, 0] - pts[:, 1]).norm(dim=-1)
+        assert mask[idx].all() and (idx[:, 0] != idx[:, 1]).all()
+        assert ((d >= width[0]) & (d <= width[1])).all(), d
