@@ -15,7 +15,7 @@ framework will iteratively sample contact point distributions ... multiple times
   argmax would give a planner nothing to retry with, so it returns the K best *distinct*
   pairs ``(i, j)``, ``i != j``, ranked by ``log p1(i) + log p2(j)`` (independent fingers). Row 0
   is the paper's Top-1 grasp (unless both fingers' argmax fall on the same point, which
-  no gripper can realise).
+  no gripper can realise); with ``width``, the K best pairs the gripper can close on come first.
 """
 
 from __future__ import annotations
@@ -79,8 +79,13 @@ def best_pairs_within(logits: torch.Tensor, xyz: torch.Tensor, width: tuple[floa
     distinct = i1.unsqueeze(2) != i2.unsqueeze(1)
     ok = distinct & (dist >= lo) & (dist <= hi)
     total = v1.unsqueeze(2) + v2.unsqueeze(1)
-    # feasible pairs first (ranked by probability), then the others: a finite offset keeps the order
-    rank = torch.where(ok, total, total - 1e4).masked_fill(~distinct | ~torch.isfinite(total), float("-inf"))
+    # Feasible pairs first, then the others, each group by probability: feasible scores shifted to
+    # >= 0, the others to <= -1 (exact whatever the logits' range); a point with itself or a masked
+    # point never.
+    valid = distinct & torch.isfinite(total)
+    lowest = total.masked_fill(~valid, float("inf")).flatten(1).min(dim=1).values.view(-1, 1, 1)
+    highest = total.masked_fill(~valid, float("-inf")).flatten(1).max(dim=1).values.view(-1, 1, 1)
+    rank = torch.where(ok, total - lowest, total - highest - 1.0).masked_fill(~valid, float("-inf"))
     top = rank.flatten(1).topk(k, dim=1)  # [B, k]
     if not bool(torch.isfinite(top.values).all()):
         raise ValueError(f"best_pairs_within: fewer than {k} distinct finger pairs inside the affordance region")

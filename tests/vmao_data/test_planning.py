@@ -52,8 +52,8 @@ def test_timed_path_waits_for_the_slowest_joint():
 
 
 def test_weak_joints_move_slower(catalog_assets):
-    """Sawyer's 9 N m wrist joints follow paths at 0.6 of the arm speed, its other joints and
-    Panda's (12 N m wrist: 0.8) at the arm speed or near it."""
+    """Sawyer's 9 N m wrist joints follow paths at 0.6 of the arm speed and Panda's 12 N m ones at
+    0.8; every other joint at the arm speed."""
     from pathlib import Path
 
     from vmao_data.control.arms import control_arms

@@ -135,3 +135,12 @@ def test_cvae_and_top1_with_a_width_close_on_feasible_pairs(tiny_config, scene):
         d = (pts[:, 0] - pts[:, 1]).norm(dim=-1)
         assert mask[idx].all() and (idx[:, 0] != idx[:, 1]).all()
         assert ((d >= width[0]) & (d <= width[1])).all(), d
+
+
+def test_best_pairs_within_keeps_feasible_pairs_first_at_any_logit_scale():
+    from vmao_model.sampling import best_pairs_within
+
+    xyz = torch.tensor([[0.0, 0, 0], [0.001, 0, 0], [0.021, 0, 0]])  # only (0, 2) and (2, 0) are 2.05-6 cm apart
+    logits = torch.tensor([[[1e5, 1e5], [0.0, 9e4], [-5e4, -1e5]]])  # and they score far below the others
+    pairs = best_pairs_within(logits, xyz, (0.0205, 0.06), k=3, candidates=3)[0].tolist()
+    assert pairs == [[2, 0], [0, 2], [0, 1]]  # the feasible ones by probability, then the best other pair
