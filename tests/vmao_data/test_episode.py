@@ -114,9 +114,9 @@ def test_a_laptop_episode_pinches_the_overhanging_base_first(catalog_assets):
     # laptop_c / Sawyer, seed 1: with the base tilted up, the screen's hand would meet the table or
     # the screen; the first arm lowers the object.
     ("laptop_c", "sawyer", 1, "lower"),
-    # pliers_b / Panda, seed 4: at the lift's height every pre-grasp of the second hand meets the
-    # first (21 cm wide hands on neighbouring handles); the first arm raises the pliers, which hang free.
-    ("pliers_b", "panda", 4, "raise"),
+    # pliers_b / Panda, seed 1: at the lift's height the second hand finds no usable grasp (21 cm
+    # wide hands on neighbouring handles); the first arm raises the pliers, which hang free.
+    ("pliers_b", "panda", 1, "raise"),
 ])
 def test_a_later_grasp_planned_again_after_moving_the_object_succeeds(catalog_assets, asset, robot, seed, phase):
     """Sequential: the second group finds no usable grasp where the lift left the object; the first

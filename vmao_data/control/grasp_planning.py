@@ -27,8 +27,8 @@ import numpy as np
 from vmao_data.control.arms import hand_geoms, open_for
 from vmao_data.control.config import EpisodeFailure
 from vmao_data.control.grasp import ContactTuple, grasp_candidates, pregrasp, rank_candidates
-from vmao_data.control.kinematics import solve_ik
-from vmao_data.control.linalg import inv_pose, matmul, norm, pose
+from vmao_data.control.kinematics import LIMIT_ZONE, ik_path, solve_ik
+from vmao_data.control.linalg import interpolate_pose, inv_pose, matmul, norm, pose
 from vmao_data.control.moving import intermediate_lift
 from vmao_data.control.planning import rrt_connect, shortcut
 from vmao_data.control.sim import EpisodeSim
@@ -36,6 +36,17 @@ from vmao_data.control.sim import EpisodeSim
 SHOULDER_HEIGHT = 0.3  # m above the arm base: where the arm "reaches from" when ranking approaches
 SOLUTIONS_PER_POSE = 2  # distinct IK solutions kept per grasp pose (another elbow may clear an arm)
 MAX_PATH_TRIES = 4  # options given up for want of a path before the group fails
+# An option whose grasp or goal posture has a joint within LIMIT_ZONE (rad) of its limit loses up to
+# LIMIT_PENALTY of score: OCAO's move from there runs the joint into its stop (Sawyer's forearm
+# roll j4 at 2.98 rad), the arm saturates and the part twists out of the fingers.
+LIMIT_PENALTY = 1.0
+# An option whose hand cannot be followed from its grasp to its goal pose by a continuous joint path
+# (``kinematics.ik_path`` on a straight hand path, PATH_CHECK_POINTS waypoints, residual above
+# PATH_RESIDUAL m: the arm would have to leave its joint limits or change branch on the way) loses
+# PATH_PENALTY: OCAO's move would stall against a stop.
+PATH_PENALTY = 2.0
+PATH_CHECK_POINTS = 8
+PATH_RESIDUAL = 0.01
 
 
 @dataclasses.dataclass(eq=False)  # options are compared by identity (they hold arrays)
@@ -203,12 +214,25 @@ class GraspPlanner:
                 if q_final is None:  # OCAO would take the hand where the arm cannot follow
                     blocked["goal out of reach with this grasp"] = blocked.get("goal out of reach with this grasp", 0) + 1
                     continue
-                found.append(GraspOption(k, contact.part, score, T, q_pre, q_grasp, q_final, grip))
+                found.append(GraspOption(k, contact.part, score - self._move_penalty(k, T, final, q_grasp, q_final),
+                                         T, q_pre, q_grasp, q_final, grip))
                 if len(found) >= SOLUTIONS_PER_POSE:
                     break
             reachable += any_ik
             out += found
         return out, reachable
+
+    def _move_penalty(self, k: int, T: np.ndarray, final: np.ndarray, q_grasp: np.ndarray,
+                      q_final: np.ndarray) -> float:
+        """Score lost by an option for its move to the goal: joints near their limits along a joint
+        path that follows the hand from ``T`` to ``final`` (``LIMIT_PENALTY``), and ``PATH_PENALTY``
+        when no such path keeps up with the hand."""
+        sim, a = self.sim, self.sim.arms[k]
+        s = np.linspace(0.0, 1.0, PATH_CHECK_POINTS + 1)[1:]
+        hand = np.stack([interpolate_pose(T, final, x) for x in s])
+        sim.scratch.qpos[:] = self.base
+        qs, residual = ik_path(sim.m, sim.scratch, a, hand, q_grasp, q_grasp + s[:, None] * (q_final - q_grasp))
+        return limit_penalty(a, q_grasp, *qs) + (PATH_PENALTY if residual.max() > PATH_RESIDUAL else 0.0)
 
     def part_pose(self, part: int) -> np.ndarray:
         """[4, 4] the part's pose in the base configuration."""
@@ -427,6 +451,13 @@ class GraspPlanner:
             plans[k] = GraspPlan(k, o.part, shortcut(path, free, sim.rng), o.q_pre, o.q_grasp, matmul(inv, P),
                                  matmul(inv, o.T), o.grip, o.q_final)
         return plans, None
+
+
+def limit_penalty(arm, *qs: np.ndarray) -> float:
+    """``LIMIT_PENALTY`` times how deep (0-1) the closest joint of ``qs`` is inside ``LIMIT_ZONE``."""
+    lo, hi = arm.joint_range[:, 0], arm.joint_range[:, 1]
+    room = min(float(np.minimum(q - lo, hi - q).min()) for q in qs)
+    return LIMIT_PENALTY * min(max(LIMIT_ZONE - room, 0.0) / LIMIT_ZONE, 1.0)
 
 
 def _why(blocked: dict[str, int]) -> str:

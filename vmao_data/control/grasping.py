@@ -52,19 +52,30 @@ def execute_grasps(sim: EpisodeSim, group: list[int], contacts: list[ContactTupl
         if not any(sim.fingers_moving(k) for k in group):
             break
         sim.step(1)
-    sim.run_for(0.1)
+    # Which geoms each finger touches, over the last 0.1 s: a pad pressed on a thin panel loses
+    # and regains its contact from one period to the next (sub-millimetre vibration), so one
+    # instant may show a finger on nothing while the grasp holds.
     object_geoms = set(np.flatnonzero(sim.scene.geom_part >= 0).tolist())
+    window = max(1, int(round(0.1 / sim.dt)))
+    mine = {k: set(sim.part_geoms[plans[k].part].tolist()) for k in group}
+    on_part = {k: np.zeros(2, int) for k in group}
+    on_other = {k: np.zeros(2, int) for k in group}
+    for _ in range(window):
+        sim.step(1)
+        for k in group:
+            for f, t in enumerate(sim.finger_contacts(k)):
+                on_part[k][f] += bool(t & mine[k])
+                on_other[k][f] += bool(t & (object_geoms - mine[k]))
     for k in group:
-        part = plans[k].part
-        touching = sim.finger_contacts(k)
-        # Each finger on the part, and on no other part of the object (a fingertip may rest on
-        # the table next to a thin part).
-        mine = set(sim.part_geoms[part].tolist())
-        ok = [bool(t & mine) and not (t & object_geoms - mine) for t in touching]
-        if not all(ok):
+        # Each finger on the part, and on no other part of the object, in most of the window (a
+        # fingertip may rest on the table next to a thin part).
+        ok = (2 * on_part[k] > window) & (2 * on_other[k] <= window)
+        if not ok.all():
+            touching = sim.finger_contacts(k)
             names = [sorted(sim.m.geom(g).name for g in t) or ["nothing"] for t in touching]
-            raise EpisodeFailure("grasp_missed", f"arm{k} on part {sim.scene.part_names[part]}: finger 1 touches "
-                                 f"{names[0]}, finger 2 touches {names[1]}")
+            raise EpisodeFailure("grasp_missed", f"arm{k} on part {sim.scene.part_names[plans[k].part]}: finger 1 "
+                                 f"touches {names[0]}, finger 2 touches {names[1]} (on the part in "
+                                 f"{on_part[k][0]} and {on_part[k][1]} of the last {window} control periods)")
     for k in group:
         sim.hold(k, plans[k].part)
         if plans[k].q_final is not None:

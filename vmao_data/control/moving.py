@@ -3,8 +3,10 @@
 The root part's pose, if the root is held, and each joint whose parent and child parts are both
 held, move along a lift - move - lower path (the lift only while the root still rests on the
 table); the joints change during the middle leg. Grippers follow OCAO's targets, computed from
-the measured part poses and joint axes at the start of the move. Parts not yet grasped are left
-uncontrolled. Slip is measured within each move, from where it starts.
+the measured part poses and joint axes at the start of the move. Each holding arm's redundancy
+follows a joint path solved for those targets before the move starts (``follow_targets``), clear
+of its joint limits. Parts not yet grasped are left uncontrolled. Slip is measured within each
+move, from where it starts.
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from vmao_data.control.config import EpisodeFailure
-from vmao_data.control.kinematics import site_pose, solve_ik
+from vmao_data.control.kinematics import ik_path, site_pose, solve_ik
 from vmao_data.control.linalg import angle_between, axis_rotation, interpolate_pose, matmul, norm
 from vmao_data.control.ocao import JointAxis, part_transforms
 from vmao_data.control.sim import EpisodeSim
@@ -136,18 +138,19 @@ def move_to_goal(sim: EpisodeSim, lift_height: float | None = None, phase: str =
         seconds = max(dist / cfg.move_speed, max(ang, joint_span) / cfg.rot_speed, 0.2)
         legs.append((A, B, int(np.ceil(seconds / sim.dt))))
     total = sum(n for _, _, n in legs)
-    done = 0
+    targets = {k: np.empty((total, 4, 4)) for k in sim.held}
+    i = 0
     for leg, (A, B, n) in enumerate(legs):
-        for i in range(1, n + 1):
-            s = i / n
+        for j in range(1, n + 1):
+            s = j / n
             root_t = interpolate_pose(A, B, s)
             frac = (s if leg == 1 else 0.0) + (1.0 if leg == 2 else 0.0)
             G = part_transforms(names[root], root_now, root_t, axes, [frac * x for x in deltas])
-            done += 1
             for k, part in sim.held.items():
-                sim.targets[k] = matmul(G.get(names[part], G[names[root]]), grip_now[k])
-                sim.posture[k] = start[k] + (done / total) * (end[k] - start[k])
-            sim.step(1)
+                targets[k][i] = matmul(G.get(names[part], G[names[root]]), grip_now[k])
+            i += 1
+    postures = {k: start[k] + np.linspace(1.0 / total, 1.0, total)[:, None] * (end[k] - start[k]) for k in sim.held}
+    follow_targets(sim, targets, postures)
     sim.mark("hold")
     sim.run_for(cfg.hold_seconds)
 
@@ -191,10 +194,40 @@ def _reposition_held(sim: EpisodeSim, target: np.ndarray, phase: str) -> None:
     dist = norm(target[:3, 3] - root_now[:3, 3])
     seconds = max(dist / sim.cfg.move_speed, angle_between(target[:3, :3], root_now[:3, :3]) / sim.cfg.rot_speed, 0.2)
     n = int(np.ceil(seconds / sim.dt))
+    targets = {k: np.empty((n, 4, 4)) for k in sim.held}
     for i in range(1, n + 1):
         G = part_transforms(names[0], root_now, interpolate_pose(root_now, target, i / n), [], [])
         for k, part in sim.held.items():
-            sim.targets[k] = matmul(G.get(names[part], G[names[0]]), grip_now[k])
-        sim.step(1)
+            targets[k][i - 1] = matmul(G.get(names[part], G[names[0]]), grip_now[k])
+    q_now = {k: sim.d.qpos[sim.arms[k].qpos].copy() for k in sim.held}
+    follow_targets(sim, targets, {k: np.repeat(q[None], n, axis=0) for k, q in q_now.items()})
     sim.mark("hold")
     sim.run_for(sim.cfg.hold_seconds)
+
+
+PATH_STRIDE = 4  # control periods between the waypoints of a held arm's joint path (linear between)
+# The OSC's posture gain while an arm follows such a path (OSCGains.kp_null, 10, otherwise): at 10 the
+# arm's redundancy lagged the path by up to 0.9 rad over a 2 s move and ran into a singularity.
+PATH_KP_NULL = 100.0
+
+
+def follow_targets(sim: EpisodeSim, targets: dict[int, np.ndarray], postures: dict[int, np.ndarray]) -> None:
+    """Step the held arms along their grip-site targets [N, 4, 4] (one per control period), each
+    arm's OSC nullspace posture on a joint path that reaches those targets (``kinematics.ik_path``,
+    solved every ``PATH_STRIDE`` periods towards ``postures`` [N, 7] and clear of the joint limits)."""
+    n = len(next(iter(targets.values())))
+    at = np.unique(np.append(np.arange(0, n, PATH_STRIDE), n - 1))
+    paths = {}
+    for k, T in targets.items():
+        sim.scratch.qpos[:] = sim.d.qpos
+        qs, _ = ik_path(sim.m, sim.scratch, sim.arms[k], T[at], sim.d.qpos[sim.arms[k].qpos], postures[k][at])
+        paths[k] = np.stack([np.interp(np.arange(n), at, qs[:, j]) for j in range(qs.shape[1])], axis=1)
+    for k in targets:
+        sim.posture_gain[k] = PATH_KP_NULL
+    for i in range(n):
+        for k in targets:
+            sim.targets[k] = targets[k][i]
+            sim.posture[k] = paths[k][i]
+        sim.step(1)
+    for k in targets:
+        sim.posture_gain[k] = None

@@ -61,9 +61,11 @@ class OperationalSpaceController:
         return np.ascontiguousarray(M_full[self._mass_index])
 
     def torques(self, d: mujoco.MjData, target: np.ndarray, q_posture: np.ndarray,
-                M_full: np.ndarray | None = None, dt: float = 0.0) -> np.ndarray:
+                M_full: np.ndarray | None = None, dt: float = 0.0, kp_null: float | None = None) -> np.ndarray:
         """Torques for the grip-site ``target`` [4, 4]; ``dt`` > 0 accumulates the integral term.
-        ``M_full``: the dense mass matrix of ``d`` when the caller already has it (shared by arms)."""
+        ``M_full``: the dense mass matrix of ``d`` when the caller already has it (shared by arms).
+        ``kp_null``: the posture gain, when not the configured one (a posture on a joint path that
+        reaches the target can be held stiffly: it does not pull against the task)."""
         arm = self.arm
         mujoco.mj_jacSite(self.m, d, self._jacp, self._jacr, arm.site)
         J = self._J  # [6, 7]
@@ -79,8 +81,11 @@ class OperationalSpaceController:
         tau = t_matmul(J, F)
         # Posture in the nullspace of the task: N^T = I - J^T Jbar^T, Jbar = M^-1 J^T Lambda.
         Jbar = matmul(Minv_JT, Lam)  # [7, 6]
-        kp_n = self.gains.kp_null
-        tau_null = matmul(M, kp_n * (q_posture - d.qpos[arm.qpos]) - self._kd_null * qd)
+        if kp_null is None:
+            kp_n, kd_n = self.gains.kp_null, self._kd_null
+        else:
+            kp_n, kd_n = kp_null, 2 * np.sqrt(kp_null)
+        tau_null = matmul(M, kp_n * (q_posture - d.qpos[arm.qpos]) - kd_n * qd)
         tau += matmul(self._eye7 - matmul_t(J.T, Jbar), tau_null)
         tau += d.qfrc_bias[arm.dof]
         return np.minimum(np.maximum(tau, self.lo), self.hi)  # np.clip, without its call overhead

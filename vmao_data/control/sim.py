@@ -46,6 +46,7 @@ class EpisodeSim:
         self.lift_start: np.ndarray | None = None  # [4, 4] the root's pose where a lift-only move began
         self.targets = [site_pose(self.d, a.site) for a in self.arms]
         self.posture = [a.home.copy() for a in self.arms]
+        self.posture_gain: list[float | None] = [None] * len(self.arms)  # None: OSCGains.kp_null
         # Transit along a planned joint path tracks the joints (the path is what was checked for
         # collisions); approach, grasp and object motion use OSC. None: OSC.
         self.joint_target: list[np.ndarray | None] = [None] * len(self.arms)
@@ -80,7 +81,8 @@ class EpisodeSim:
                                                                     qd_target=self.joint_velocity[k])
                 else:
                     d.ctrl[a.actuators] = self.osc[k].torques(d, self.targets[k], self.posture[k], M_full=self.M_full,
-                                                              dt=self.dt if self.carrying[k] else 0.0)
+                                                              dt=self.dt if self.carrying[k] else 0.0,
+                                                              kp_null=self.posture_gain[k])
                 d.ctrl[a.gripper_actuators] = self.grip[k]
             try:
                 mujoco.mj_step(m, d, nstep=cfg.control_every)
