@@ -26,12 +26,13 @@ def _records(ids, cfg):
         rng = np.random.default_rng([cfg.seed, i])
         cause = CAUSES[i % len(CAUSES)]
         out.append(EpisodeRecord(
-            episode_id=i, seed=cfg.seed, scan_xyz=rng.normal(size=(POINTS, 3)).astype(np.float32),
-            scan_rgb=rng.integers(0, 256, (POINTS, 3), dtype=np.uint8),
-            scan_part=rng.integers(-1, PARTS, POINTS).astype(np.int16),
+            episode_id=i, seed=cfg.seed, scan_xyz=rng.normal(size=(1, POINTS, 3)).astype(np.float32),  # parallel: 1 scan
+            scan_rgb=rng.integers(0, 256, (1, POINTS, 3), dtype=np.uint8),
+            scan_part=rng.integers(-1, PARTS, (1, POINTS)).astype(np.int16),
             contact_points=rng.normal(size=(ARMS, 2, 3)).astype(np.float32),
             contact_index=rng.integers(0, POINTS, (ARMS, 2)).astype(np.int32),
-            contact_part=rng.integers(0, PARTS, ARMS).astype(np.int16), success=cause == "success", cause=cause,
+            contact_part=rng.integers(0, PARTS, ARMS).astype(np.int16), contact_scan=np.zeros(ARMS, np.int16),
+            scan_part_poses=rng.normal(size=(1, PARTS, 7)), scans_taken=1, success=cause == "success", cause=cause,
             initial_part_poses=rng.normal(size=(PARTS, 7)), goal_part_poses=rng.normal(size=(PARTS, 7)),
             final_part_poses=rng.normal(size=(PARTS, 7)), initial_joints=rng.normal(size=JOINTS),
             goal_joints=rng.normal(size=JOINTS), final_joints=rng.normal(size=JOINTS),

@@ -51,9 +51,10 @@ def make_dataset(path: Path, episodes: int = EPISODES, n: int = N_POINTS) -> str
     pose = np.tile([0.0, 0, 0, 1, 0, 0, 0], (1, 1))
     faces = np.array([[[-0.05, 0.0, 0.05], [0.05, 0.0, 0.05]], [[0.0, -0.1, 0.05], [0.0, 0.1, 0.05]]], np.float32)
     records = [EpisodeRecord(
-        episode_id=i, seed=i, scan_xyz=xyz[i].numpy().astype(np.float32),
-        scan_rgb=np.clip(rgb[i].numpy() * 255, 0, 255).astype(np.uint8), scan_part=np.zeros(n, np.int16),
+        episode_id=i, seed=i, scan_xyz=xyz[i].numpy().astype(np.float32)[None],  # one part: one grasp group
+        scan_rgb=np.clip(rgb[i].numpy() * 255, 0, 255).astype(np.uint8)[None], scan_part=np.zeros((1, n), np.int16),
         contact_points=faces, contact_index=np.zeros((2, 2), np.int32), contact_part=np.zeros(2, np.int16),
+        contact_scan=np.zeros(2, np.int16), scan_part_poses=pose[None], scans_taken=1,
         success=True, cause="success", initial_part_poses=pose, goal_part_poses=pose, final_part_poses=pose,
         initial_joints=np.zeros(0), goal_joints=np.zeros(0), final_joints=np.zeros(0),
         part_errors=np.zeros((1, 2))) for i in range(episodes)]

@@ -1,7 +1,10 @@
 """Test harness: a tagged dataset of real scans labelled with the seed demos (Algorithm 1's T <- D).
 
 Scene ``i`` has seed ``trial_seed(7, i)``; every episode is stored as a success with the demo
-contacts of that scene, at ``n`` points from 160 x 120 scans, so training on it is quick.
+contacts of that scene, at ``n`` points from 160 x 120 scans, so training on it is quick. Nothing
+is executed, so each episode holds one scan, of the initial scene (``scans_taken`` 1: the second
+group's scan is zeros and both arms' contacts index the first, as for an episode that ended
+before its second group).
 """
 
 from pathlib import Path
@@ -34,9 +37,14 @@ def demo_dataset(path: Path, assets_dir: Path, asset: str = "pliers_b", scenes: 
         world = np.array([c.world(init[c.part]) for c in contacts], np.float32)
         index = np.array([[np.argmin(np.linalg.norm(scan.xyz - p, axis=1)) for p in arm] for arm in world], np.int32)
         poses = np.stack([pose7(T) for T in init])
+        def later(a):  # [G, ...]: the first scan, then zeros for the group never reached
+            return np.stack([a, np.zeros_like(a)])
+
         records.append(EpisodeRecord(
-            episode_id=i, seed=trial_seed(7, i), scan_xyz=scan.xyz, scan_rgb=scan.rgb, scan_part=scan.part,
-            contact_points=world, contact_index=index, contact_part=np.array([c.part for c in contacts], np.int16),
+            episode_id=i, seed=trial_seed(7, i), scan_xyz=later(scan.xyz), scan_rgb=later(scan.rgb),
+            scan_part=later(scan.part), contact_points=world, contact_index=index,
+            contact_part=np.array([c.part for c in contacts], np.int16), contact_scan=np.zeros(2, np.int16),
+            scan_part_poses=later(np.stack([pose7(T) for T in init])), scans_taken=1,
             success=True, cause="success", initial_part_poses=poses, goal_part_poses=poses, final_part_poses=poses,
             initial_joints=scene.initial.joints, goal_joints=scene.initial.joints, final_joints=scene.initial.joints,
             part_errors=np.zeros((2, 2))))

@@ -3,12 +3,19 @@
 Every write is one Icechunk commit whose metadata records provenance; a frozen version is an
 immutable tag; ``PATH@TAG`` (or ``PATH@SNAPSHOT_ID``) opens that version read-only.
 
-On-disk schema (``schema_version`` 1; the full table is in ``datasets/README.md``). Root group
+On-disk schema (``schema_version`` 2; the full table is in ``datasets/README.md``). Root group
 attributes: ``format`` ("vmao.contact-episodes"), ``schema_version``, ``config``
 (:class:`DatasetConfig`), ``causes`` (the cause vocabulary, code = index), ``fields`` and
 ``created_with``. One array per :class:`EpisodeRecord` field (shapes there and in ``FIELDS``), with
 a leading ``episode`` dimension and rows in episode_id order, plus ``checksum [E,K+1,32] u1``: the
 sha256 of each of the K fields' value per episode, then a sha256 sealing those K digests.
+
+Version 2 stores one scan per grasp group (paper 3.2: the i-th grasp is drawn from the scene it
+meets, after the earlier groups have grasped and lifted their parts): ``scan_* [G, N, ...]`` with G
+the number of groups of the dataset's order, and ``contact_scan [A]``, the scan each arm's
+``contact_index`` points into. Version 1 (one scan, taken before anything moved) stays readable:
+``read``/``read_block`` present it in version 2's shapes (G = 1, ``contact_scan`` all 0);
+verification and content hashes use its own stored fields.
 
 Chunking: along ``episode`` each array holds as many episodes per chunk as fit in
 ``CHUNK_TARGET_BYTES`` (a power of two, 1 .. 1024): a scan of 8,192 points is one episode per
@@ -50,9 +57,10 @@ from vmao_data.errors import VmaoError
 from vmao_data.numerics import numerics_info
 
 FORMAT = "vmao.contact-episodes"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+READABLE_SCHEMAS = (1, 2)
 CAUSES = ("success", "ik_failed", "no_path", "grasp_missed", "slipped", "arms_collided", "goal_not_reached",
-          "timeout", "diverged")  # new causes go at the end: stored datasets keep their meaning
+          "timeout", "diverged", "perception_failed")  # new causes go at the end: stored datasets keep their meaning
 CHUNK_TARGET_BYTES = 16 * 1024
 MAX_EPISODES_PER_CHUNK = 1024
 MANIFEST_SPLIT = 256
@@ -74,7 +82,8 @@ class CorruptDatasetError(DatasetError):
 
 @dataclasses.dataclass(frozen=True)
 class Field:
-    """One stored array: per-episode shape in symbols N, A, P, J (scan points, arms, parts, joints)."""
+    """One stored array: per-episode shape in symbols G, N, A, P, J (scans, i.e. grasp groups; scan
+    points; arms; parts; joints)."""
 
     name: str
     dtype: str
@@ -86,12 +95,15 @@ class Field:
 FIELDS: tuple[Field, ...] = (
     Field("episode_id", "<i8", (), ()),
     Field("seed", "<i8", (), ()),
-    Field("scan_xyz", "<f4", ("N", 3), ("point", "xyz")),
-    Field("scan_rgb", "|u1", ("N", 3), ("point", "rgb")),
-    Field("scan_part", "<i2", ("N",), ("point",)),
+    Field("scan_xyz", "<f4", ("G", "N", 3), ("scan", "point", "xyz")),
+    Field("scan_rgb", "|u1", ("G", "N", 3), ("scan", "point", "rgb")),
+    Field("scan_part", "<i2", ("G", "N"), ("scan", "point")),
     Field("contact_points", "<f4", ("A", 2, 3), ("arm", "finger", "xyz")),
     Field("contact_index", "<i4", ("A", 2), ("arm", "finger")),
     Field("contact_part", "<i2", ("A",), ("arm",)),
+    Field("contact_scan", "<i2", ("A",), ("arm",)),
+    Field("scan_part_poses", "<f8", ("G", "P", 7), ("scan", "part", "pose")),
+    Field("scans_taken", "<i2", (), ()),
     Field("success", "|b1", (), ()),
     Field("cause", "|i1", (), ()),
     Field("initial_part_poses", "<f8", ("P", 7), ("part", "pose")),
@@ -107,6 +119,19 @@ FIELDS: tuple[Field, ...] = (
     Field("wall_seconds", "<f8", (), (), hashed=False),
 )
 FIELD_NAMES = tuple(f.name for f in FIELDS)
+_SCAN_FIELDS = ("scan_xyz", "scan_rgb", "scan_part")
+_NEW_IN_V2 = ("contact_scan", "scan_part_poses", "scans_taken")
+# Version 1: one scan per episode, no contact_scan.
+FIELDS_V1: tuple[Field, ...] = tuple(
+    Field(f.name, f.dtype, f.shape[1:], f.dims[1:]) if f.name in _SCAN_FIELDS else f
+    for f in FIELDS if f.name not in _NEW_IN_V2)
+
+
+def fields_of(schema_version: int) -> tuple[Field, ...]:
+    """The stored fields of a schema version."""
+    if schema_version not in READABLE_SCHEMAS:
+        raise DatasetError(f"schema_version {schema_version!r}; this vmao reads {', '.join(map(str, READABLE_SCHEMAS))}")
+    return FIELDS if schema_version == 2 else FIELDS_V1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -153,23 +178,40 @@ class DatasetConfig:
         a, b = self.to_dict(), other.to_dict()
         return [f"{k}: {a[k]!r} != {b[k]!r}" for k in a if a[k] != b[k]]
 
+    @property
+    def scans(self) -> int:
+        """G: scans per episode, one before each grasp group of ``order``."""
+        from vmao_data.orders import grasp_groups
+
+        try:
+            return len(grasp_groups(self.order, self.parts))
+        except ValueError as e:
+            raise DatasetError(f"dataset config: {e}") from None
+
     def shape(self, field: Field) -> tuple[int, ...]:
         sym = {"N": self.scan_points, "A": self.arms, "P": self.parts, "J": self.joints}
+        if "G" in field.shape:
+            sym["G"] = self.scans
         return tuple(sym[s] if isinstance(s, str) else s for s in field.shape)
 
 
 @dataclasses.dataclass(eq=False)
 class EpisodeRecord:
-    """One executed contact trial. Shapes: N scan points, A arms, P parts, J object joints."""
+    """One executed contact trial. Shapes: G scans (one before each grasp group), N scan points,
+    A arms, P parts, J object joints."""
 
     episode_id: int
     seed: int
-    scan_xyz: np.ndarray            # [N,3] f4, world frame
-    scan_rgb: np.ndarray            # [N,3] u1
-    scan_part: np.ndarray           # [N] i2, -1 background
-    contact_points: np.ndarray      # [A,2,3] f4, finger 1 / finger 2 per arm, world frame
-    contact_index: np.ndarray       # [A,2] i4, into the scan
+    scan_xyz: np.ndarray            # [G,N,3] f4, world frame; scan g taken before group g plans
+    scan_rgb: np.ndarray            # [G,N,3] u1
+    scan_part: np.ndarray           # [G,N] i2, -1 background
+    contact_points: np.ndarray      # [A,2,3] f4, finger 1 / finger 2 per arm, world frame at its scan
+    contact_index: np.ndarray       # [A,2] i4, into scan contact_scan[a]
     contact_part: np.ndarray        # [A] i2
+    contact_scan: np.ndarray        # [A] i2, the scan (grasp group) each arm's contacts were chosen on
+    scan_part_poses: np.ndarray     # [G,P,7] f8, the parts' poses when each scan was taken
+    scans_taken: int                # scans 0 .. scans_taken-1 exist; an episode that ended before
+    #                                 group g has zeros in scan g (its arms index the last scan taken)
     success: bool
     cause: str                      # one of CAUSES
     initial_part_poses: np.ndarray  # [P,7] f8, xyz + quaternion wxyz
@@ -330,41 +372,44 @@ def _episodes_per_chunk(cfg: DatasetConfig, f: Field) -> int:
     return min(MAX_EPISODES_PER_CHUNK, 2 ** int(math.log2(CHUNK_TARGET_BYTES // nbytes)))
 
 
-def _init_dataset(repo: ic.Repository, cfg: DatasetConfig, location: str) -> None:
+def _init_dataset(repo: ic.Repository, cfg: DatasetConfig, location: str, schema_version: int) -> None:
     """The first vmao commit: root attributes (schema, config) and empty arrays."""
     from vmao_data.manifest import code_version
 
     session = repo.writable_session(BRANCH)
-    attrs = {"format": FORMAT, "schema_version": SCHEMA_VERSION, "config": cfg.to_dict(), "causes": list(CAUSES),
+    fields = fields_of(schema_version)
+    attrs = {"format": FORMAT, "schema_version": schema_version, "config": cfg.to_dict(), "causes": list(CAUSES),
              "fields": [{"name": f.name, "dtype": f.dtype, "shape": list(f.shape), "dims": list(f.dims),
-                         "hashed": f.hashed} for f in FIELDS],
+                         "hashed": f.hashed} for f in fields],
              "created_with": code_version()}
     root = zarr.group(store=session.store, attributes=attrs)
-    for f in FIELDS:
+    for f in fields:
         shape = cfg.shape(f)
         root.create_array(f.name, shape=(0, *shape), dtype=f.dtype, chunks=(_episodes_per_chunk(cfg, f),
                           *(max(1, d) for d in shape)), dimension_names=("episode", *f.dims),
                           fill_value=False if f.dtype == "|b1" else 0,
                           attributes={"causes": list(CAUSES)} if f.name == "cause" else None)
-    k = len(FIELDS) + 1
+    k = len(fields) + 1
     root.create_array("checksum", shape=(0, k, 32), dtype="|u1",
                       chunks=(max(1, 2 ** int(math.log2(max(1, CHUNK_TARGET_BYTES // (k * 32))))), k, 32),
                       dimension_names=("episode", "field", "sha256"), fill_value=0,
-                      attributes={"algorithm": "sha256", "fields": [*FIELD_NAMES, "(row seal)"]})
+                      attributes={"algorithm": "sha256", "fields": [*(f.name for f in fields), "(row seal)"]})
     session.commit(f"create dataset {Path(location).name or location}",
-                   metadata={"action": "create", "schema_version": SCHEMA_VERSION, "config": cfg.to_dict(),
+                   metadata={"action": "create", "schema_version": schema_version, "config": cfg.to_dict(),
                              "code": code_version(), "libraries": _library_versions(),
                              "numerics": numerics_info(), "host": _host()})
 
 
 def create_dataset(location: str | os.PathLike, config: DatasetConfig, storage_options: dict | None = None,
-                   exist_ok: bool = False) -> "Dataset":
+                   exist_ok: bool = False, schema_version: int = SCHEMA_VERSION) -> "Dataset":
     """A new empty dataset at a folder or ``s3://bucket/prefix``.
 
-    ``exist_ok`` opens an existing dataset instead when its config is equal (the explorer's resume)
-    and refuses one made with a different config. A local dataset is built in a sibling temporary
-    folder and moved into place, so a crash leaves nothing half-made.
+    ``exist_ok`` opens an existing dataset instead when its config and schema version are equal
+    (the explorer's resume) and refuses one made otherwise. A local dataset is built in a sibling
+    temporary folder and moved into place, so a crash leaves nothing half-made. ``schema_version``:
+    an older layout, for tests and migrations (its records must have that version's shapes).
     """
+    fields_of(schema_version)
     location = os.fspath(location)
     local = "://" not in location
     storage = _storage(location, storage_options)
@@ -377,15 +422,18 @@ def create_dataset(location: str | os.PathLike, config: DatasetConfig, storage_o
         diff = ds.config.differences(config)
         if diff:
             raise DatasetError(f"dataset {location} was made with a different config: {'; '.join(diff)}")
+        if ds.schema_version != schema_version:
+            raise DatasetError(f"dataset {location} has schema_version {ds.schema_version}; this vmao writes "
+                               f"{schema_version} (one scan per grasp group): write into a new dataset")
         return ds
     if not local:
-        _init_dataset(ic.Repository.create(storage, _repo_config()), config, location)
+        _init_dataset(ic.Repository.create(storage, _repo_config()), config, location, schema_version)
         return open_dataset(location, storage_options)
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".creating", dir=target.parent))
     try:
         _init_dataset(ic.Repository.create(ic.local_filesystem_storage(str(tmp)), _repo_config()), config,
-                      location)
+                      location, schema_version)
         if target.exists():
             target.rmdir()
         os.rename(tmp, target)
@@ -413,16 +461,17 @@ def _digests(values: np.ndarray) -> np.ndarray:
     return out
 
 
-def _checksum_rows(block: dict[str, np.ndarray]) -> np.ndarray:
+def _checksum_rows(block: dict[str, np.ndarray], fields: tuple[Field, ...] = FIELDS) -> np.ndarray:
     """[n, K+1, 32]: per-field digests of each episode, then a seal over them."""
-    rows = np.stack([_digests(block[name]) for name in FIELD_NAMES], axis=1)
+    rows = np.stack([_digests(block[f.name]) for f in fields], axis=1)
     return np.concatenate([rows, _digests(rows.reshape(len(rows), -1))[:, None]], axis=1)
 
 
-def records_to_block(records: list[EpisodeRecord], cfg: DatasetConfig) -> dict[str, np.ndarray]:
+def records_to_block(records: list[EpisodeRecord], cfg: DatasetConfig,
+                     fields: tuple[Field, ...] = FIELDS) -> dict[str, np.ndarray]:
     """Stack records into one array per field ([n, ...] each), checking shapes, dtypes and causes."""
     block = {}
-    for f in FIELDS:
+    for f in fields:
         shape, want = cfg.shape(f), np.dtype(f.dtype)
         rows = []
         for r in records:
@@ -445,7 +494,7 @@ def records_to_block(records: list[EpisodeRecord], cfg: DatasetConfig) -> dict[s
 
 def _record(block: dict[str, np.ndarray], j: int) -> EpisodeRecord:
     kw = {name: block[name][j] for name in FIELD_NAMES}
-    for name in ("episode_id", "seed", "sim_steps"):
+    for name in ("episode_id", "seed", "sim_steps", "scans_taken"):
         kw[name] = int(kw[name])
     for name in ("sim_seconds", "plan_seconds", "wall_seconds"):
         kw[name] = float(kw[name])
@@ -489,11 +538,15 @@ class Dataset:
         if attrs.get("format") != FORMAT:
             raise DatasetError(f"{self.location} is an Icechunk repository but not a vmao dataset "
                                f"(no {FORMAT!r} format in the root group at {self.ref})")
-        if attrs.get("schema_version") != SCHEMA_VERSION:
+        if attrs.get("schema_version") not in READABLE_SCHEMAS:
             raise DatasetError(f"{self.location} has schema_version {attrs.get('schema_version')}; "
-                               f"this vmao reads schema_version {SCHEMA_VERSION}")
+                               f"this vmao reads schema_version {', '.join(map(str, READABLE_SCHEMAS))}")
+        self._schema = int(attrs["schema_version"])
+        self._fields = fields_of(self._schema)
+        self._names = tuple(f.name for f in self._fields)
         self.config = DatasetConfig.from_dict(attrs["config"])
-        self._arrays = {name: self._group[name] for name in (*FIELD_NAMES, "checksum")}
+        self._causes = list(attrs.get("causes", CAUSES))  # the vocabulary it was written with (a prefix of CAUSES)
+        self._arrays = {name: self._group[name] for name in (*self._names, "checksum")}
         self._ids = self._read_ids()
 
     def _read_ids(self) -> np.ndarray:
@@ -512,7 +565,12 @@ class Dataset:
 
     @property
     def schema_version(self) -> int:
-        return SCHEMA_VERSION
+        return self._schema
+
+    @property
+    def fields(self) -> tuple[Field, ...]:
+        """The stored fields, in the order of the ``checksum`` array's columns."""
+        return self._fields
 
     @property
     def writable(self) -> bool:
@@ -549,10 +607,29 @@ class Dataset:
         pos = int(np.searchsorted(self._ids, episode_id))
         if pos >= len(self._ids) or self._ids[pos] != episode_id:
             raise DatasetError(f"episode {episode_id} is not in dataset {self.location}@{self.ref}")
-        return _record({name: self._arrays[name][pos:pos + 1] for name in FIELD_NAMES}, 0)
+        return _record(self.read_block(pos, pos + 1), 0)
 
     def read_block(self, start: int, stop: int, fields: tuple[str, ...] = FIELD_NAMES) -> dict[str, np.ndarray]:
-        """Rows ``start:stop`` (positions, episode_id order) of the named arrays."""
+        """Rows ``start:stop`` (positions, episode_id order) of the named arrays, in the current
+        schema's shapes (a version-1 dataset: scans ``[n, 1, N, ...]``, ``contact_scan`` 0)."""
+        if self._schema == SCHEMA_VERSION:
+            return self._read_stored(start, stop, fields)
+        want = set(fields) - set(_NEW_IN_V2) | ({"initial_part_poses"} if "scan_part_poses" in fields else set())
+        stored = self._read_stored(start, stop, tuple(sorted(want)))
+        out = {k: (v[:, None] if k in _SCAN_FIELDS else v) for k, v in stored.items()}
+        if "contact_scan" in fields:
+            out["contact_scan"] = np.zeros((len(self._ids[start:stop]), self.config.arms), np.int16)
+        if "scan_part_poses" in fields:  # version 1 scanned the initial state
+            out["scan_part_poses"] = stored["initial_part_poses"][:, None]
+        if "scans_taken" in fields:
+            out["scans_taken"] = np.ones(len(self._ids[start:stop]), np.int16)
+        return {k: out[k] for k in fields}
+
+    def _read_stored(self, start: int, stop: int, fields: tuple[str, ...]) -> dict[str, np.ndarray]:
+        """Rows of the arrays as stored (the ``checksum`` array included)."""
+        unknown = [f for f in fields if f not in self._arrays]
+        if unknown:
+            raise DatasetError(f"no array {unknown[0]!r} in dataset {self.location} (schema_version {self._schema})")
         return {name: self._arrays[name][start:stop] for name in fields}
 
     def summary(self, with_hash: bool = True) -> dict:
@@ -560,7 +637,7 @@ class Dataset:
         cause = self._arrays["cause"][:] if len(self) else np.zeros(0, np.int8)
         tags = sorted(t for t, s in self.tags().items() if s == self.snapshot_id)
         return {"location": self.location, "ref": self.ref, "snapshot_id": self.snapshot_id, "tags": tags,
-                "schema_version": SCHEMA_VERSION, "format": FORMAT, "config": self.config.to_dict(),
+                "schema_version": self._schema, "format": FORMAT, "config": self.config.to_dict(),
                 "episodes": len(self), "successes": int((cause == 0).sum()),
                 "causes": {c: int((cause == k).sum()) for k, c in enumerate(CAUSES)},
                 "episode_ids": id_ranges(self._ids),
@@ -607,14 +684,14 @@ class Dataset:
             raise DatasetError(f"{self.location}@{self.ref} is a frozen version; open {self.location} to append")
         if not records:
             raise DatasetError("append needs at least one episode")
-        block = records_to_block(records, self.config)
+        block = records_to_block(records, self.config, self._fields)
         order = np.argsort(block["episode_id"], kind="stable")
         block = {k: v[order] for k, v in block.items()}
         ids = block["episode_id"]
         dup = np.concatenate([ids[1:][ids[1:] == ids[:-1]], np.intersect1d(ids, self._ids)])
         if len(dup):
             raise DatasetError(f"episode {int(dup[0])} is already in dataset {self.location} (or twice in the batch)")
-        block["checksum"] = _checksum_rows(block)
+        block["checksum"] = _checksum_rows(block, self._fields)
         meta = self._metadata("append", ids, block["seed"], provenance)
         session = self._writable_session()
         group = zarr.open_group(session.store, mode="r+", use_consolidated=False)
@@ -660,7 +737,7 @@ class Dataset:
             raise DatasetError(f"provenance is not plain JSON: {e}") from None
         if self._code is None:
             self._code = code_version()
-        return {"action": action, "schema_version": SCHEMA_VERSION, "episodes": int(len(ids)),
+        return {"action": action, "schema_version": self._schema, "episodes": int(len(ids)),
                 "episode_ids": id_ranges(ids), "seeds": sorted({int(s) for s in seeds}),
                 "config": self.config.to_dict(), "code": self._code, "libraries": _library_versions(),
                 "numerics": numerics_info(), "host": _host(), "provenance": prov}
@@ -670,17 +747,17 @@ class Dataset:
     def _scan(self) -> tuple[str, list[Problem], int]:
         """Recompute every (field, episode) sha256 from the stored values; compare with the recorded
         ones; fold the hashed fields into the content hash."""
-        header = {"format": FORMAT, "schema_version": SCHEMA_VERSION, "config": self.config.to_dict(),
-                  "causes": list(CAUSES), "fields": [[f.name, f.dtype, list(self.config.shape(f))]
-                                                      for f in FIELDS if f.hashed]}
+        header = {"format": FORMAT, "schema_version": self._schema, "config": self.config.to_dict(),
+                  "causes": self._causes, "fields": [[f.name, f.dtype, list(self.config.shape(f))]
+                                                      for f in self._fields if f.hashed]}
         h = hashlib.sha256(json.dumps(header, sort_keys=True, separators=(",", ":")).encode())
         n, problems, checked = len(self), [], 0
         recorded = self._read_safe("checksum", 0, n, problems)
-        sealed = (_digests(recorded[:, :-1].reshape(n, len(FIELDS) * 32)) == recorded[:, -1]).all(axis=1)
+        sealed = (_digests(recorded[:, :-1].reshape(n, len(self._fields) * 32)) == recorded[:, -1]).all(axis=1)
         unreadable = {p.position for p in problems}
         problems += [Problem("checksum", self._id_at(p), int(p), "recorded checksums do not match their seal")
                      for p in np.nonzero(~sealed)[0] if p not in unreadable]
-        for k, f in enumerate(FIELDS):
+        for k, f in enumerate(self._fields):
             step = max(self._arrays[f.name].chunks[0], 64)
             for start in range(0, n, step):
                 stop = min(n, start + step)
@@ -720,7 +797,8 @@ class Dataset:
         """Re-read every stored value and compare its sha256 with the checksum written in the same
         commit; a flipped byte in any chunk file is reported with its array and episode."""
         digest, problems, checked = self._scan()
-        return VerifyReport(not problems, len(self), len(FIELDS), checked, problems, None if problems else digest)
+        return VerifyReport(not problems, len(self), len(self._fields), checked, problems,
+                            None if problems else digest)
 
     def content_hash(self) -> str:
         """sha256 of schema, config and the deterministic arrays (see the module docstring); raises
@@ -739,14 +817,17 @@ class Dataset:
         if src.config != self.config:
             raise DatasetError(f"cannot copy {src.location}@{src.ref} into {self.location}: other config "
                                f"({'; '.join(self.config.differences(src.config)[:3])})")
+        if src.schema_version != self._schema:
+            raise DatasetError(f"cannot copy {src.location}@{src.ref} (schema_version {src.schema_version}) into "
+                               f"{self.location} (schema_version {self._schema})")
         session = self._writable_session()
         group = zarr.open_group(session.store, mode="r+", use_consolidated=False)
         group.attrs.update({"copied_from": metadata.get("source", {})})  # not hashed; makes an empty copy a commit
         n = len(src)
-        for name in (*FIELD_NAMES, "checksum"):
+        for name in (*self._names, "checksum"):
             group[name].resize((n, *group[name].shape[1:]))
         for start in range(0, n, COPY_BLOCK):
-            self._write(group, start, src.read_block(start, min(n, start + COPY_BLOCK), FIELD_NAMES + ("checksum",)))
+            self._write(group, start, src._read_stored(start, min(n, start + COPY_BLOCK), self._names + ("checksum",)))
         sid = self._commit(session, message, metadata)
         self._load(sid)
         return sid
@@ -755,9 +836,12 @@ class Dataset:
 def diff_datasets(a: Dataset, b: Dataset) -> DatasetDiff:
     """Episodes in ``b`` not in ``a`` (added), in ``a`` not in ``b`` (removed), and in both with a
     different recorded checksum of a hashed field (changed). Works across datasets too."""
+    if a.schema_version != b.schema_version:
+        raise DatasetError(f"cannot diff {a.location}@{a.ref} (schema_version {a.schema_version}) against "
+                           f"{b.location}@{b.ref} (schema_version {b.schema_version})")
     ia, ib = a.episode_ids(), b.episode_ids()
     common = np.intersect1d(ia, ib)
-    hashed = [k for k, f in enumerate(FIELDS) if f.hashed]
+    hashed = [k for k, f in enumerate(a._fields) if f.hashed]
     ca = a._arrays["checksum"][:][np.searchsorted(ia, common)][:, hashed] if len(common) else np.zeros((0,))
     cb = b._arrays["checksum"][:][np.searchsorted(ib, common)][:, hashed] if len(common) else np.zeros((0,))
     changed = common[(ca != cb).reshape(len(common), -1).any(axis=1)] if len(common) else common

@@ -47,14 +47,15 @@ def episode_table(ds: Dataset):
     import pyarrow as pa
 
     b = ds.read_block(0, len(ds), ("episode_id", "seed", "success", "cause", "contact_part", "contact_index",
-                                   "contact_points", "part_errors", "sim_steps", "sim_seconds", "plan_seconds",
-                                   "wall_seconds"))
+                                   "contact_scan", "contact_points", "scans_taken", "part_errors", "sim_steps",
+                                   "sim_seconds", "plan_seconds", "wall_seconds"))
     cols: dict[str, object] = {"episode_id": b["episode_id"], "seed": b["seed"], "success": b["success"],
                                "cause": pa.array([CAUSES[int(c)] for c in b["cause"]], pa.string()),
-                               "cause_code": b["cause"]}
+                               "cause_code": b["cause"], "scans_taken": b["scans_taken"]}
     cfg = ds.config
     for a in range(cfg.arms):
         cols[f"contact_part_arm{a}"] = b["contact_part"][:, a]
+        cols[f"contact_scan_arm{a}"] = b["contact_scan"][:, a]  # the scan its contact indices point into
         for f in range(2):
             cols[f"contact_index_arm{a}_f{f + 1}"] = b["contact_index"][:, a, f]
             for x, axis in enumerate("xyz"):

@@ -3,16 +3,20 @@
 ``evaluate(EvaluateConfig) -> EvaluateResult``. For each seeded run r: build the scene (seed from
 ``(seed, r)``), scan it, estimate the part poses from the scan (ICP, or the oracle), sample contact
 tuples for each part from the model (inside that part's affordance region of the scan, two points
-the gripper can close on: the width range of the asset's seed demos), convert
-them into the part frames with the *estimated* poses, and execute; a run whose first grasp cannot
-be planned (IK failed or no path, before any arm moved) samples again, up to ``attempts``; a
-planning failure of a later group, after the first has grasped and moved, ends the run as a failure. Every number in the table comes
-from executed episodes.
+the gripper can close on: the width range of the asset's seed demos), convert them into the part
+frames with the *estimated* poses, and execute. Each grasp group draws from the scene it meets
+(paper 3.2): before a later group plans, the scene is scanned again (the earlier groups' parts
+lifted), poses are estimated on that scan, and the group's tuples are drawn on it. A run whose
+first grasp cannot be planned (IK failed or no path, before any arm moved) samples again, up to
+``attempts``; a planning failure of a later group, after the first has grasped and moved, ends
+the run as a failure. Every number in the table comes from executed episodes.
 
 Outputs under ``out/`` (cells accumulate, so several evaluations fill one table):
 - ``cells/ROBOT__METHOD__ORDER__ASSET.parquet``  one row per run (seed, success, cause, attempts, ...)
 - ``episodes/ROBOT__METHOD__ORDER__ASSET/run_XXXX.json``  per run: asset, robot, arms, order, seed,
-  contacts (part frame), outcome; ``run_XXXX.npz``: the scan and the model's probabilities
+  contacts (part frame, and the scan each was drawn on), scans taken, outcome; ``run_XXXX.npz``: the
+  S scans of the executed attempt (``xyz [S, N, 3]``, ``rgb``, ``part``, ``affordance``) and the
+  model's probabilities on each (``probability [S, N, 2]``)
 - ``table.md``, ``table.csv``  success rate with its 95 % Wilson interval per (robot, method, order)
   x object, from every *current* cell: a cell whose checkpoint file is gone or no longer holds the
   bytes it was evaluated with (sha256 recorded per row), or that evaluated an asset other than the
@@ -98,75 +102,167 @@ def _run(cfg: EvaluateConfig, r: int, cell_dir: Path) -> dict:
         return _run_one(cfg, r, cell_dir)
 
 
+class _GroupSampler:
+    """Contact tuples for one run, each grasp group's drawn from the scan it meets (paper 3.2:
+    P(g1 | p(0)) P(g2 | p(1)) ...): the first group's from the scan of the initial scene (``attempts``
+    draws per part, tried in turn while nothing has moved), a later group's from a fresh scan taken
+    by :func:`run_episode`'s ``before_group`` hook once the earlier groups have lifted their parts
+    (one draw: a failure after physical execution is the run's result). Poses come from the
+    estimator on the same scan; the tuples are stored in the part frames of those estimates."""
+
+    def __init__(self, cfg: EvaluateConfig, scene, model, seed: int):
+        from vmao_data.affordance import grasp_width_of
+        from vmao_data.pose_estimation import ICPEstimator, OracleEstimator
+        from vmao_data.rendering import RGBDRenderer
+        from vmao_data.scan import ScanConfig
+
+        self.cfg, self.scene, self.model, self.seed = cfg, scene, model, seed
+        self.scan_cfg = ScanConfig(width=cfg.scan_width, height=cfg.scan_height, n_points=cfg.scan_points)
+        self.estimator = ICPEstimator() if cfg.estimator == "icp" else OracleEstimator()
+        self.width = grasp_width_of(scene.asset)
+        self.renderer = RGBDRenderer(scene.model, cfg.scan_width, cfg.scan_height)
+        self.scans, self.estimates, self.maps = [], [], []  # per scan taken in the current attempt
+        self.drawn: dict[int, tuple] = {}  # arm -> (ContactTuple, scan index) drawn by the hook
+
+    def restart(self) -> None:
+        """A new attempt: keep the first scan only, forget the later groups' draws."""
+        self.scans, self.estimates, self.maps = self.scans[:1], self.estimates[:1], self.maps[:1]
+        self.drawn = {}
+
+    def executed(self, contacts) -> list[tuple]:
+        """(ContactTuple, scan index) per arm as executed: a later group's tuple drawn on its own
+        scan where the episode got that far, else the one anticipated on the first scan."""
+        return [self.drawn.get(k, (c, 0)) for k, c in enumerate(contacts)]
+
+    def close(self) -> None:
+        self.renderer.close()
+
+    def scan(self, data=None):
+        """Scan ``data`` (the initial state by default), estimate the part poses on it, keep both."""
+        from vmao_data.scan import scan_scene
+
+        scan = scan_scene(self.scene, self.scan_cfg, data=data, renderer=self.renderer)
+        self.scans.append(scan)
+        self.estimates.append(self.estimator.estimate(scan, self.scene.asset))
+        self.maps.append(self._probability_map(scan))
+        return scan
+
+    def draws(self, scan, parts: list[int], k: int, stream: int) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        """Per part: ``k`` tuples inside its affordance region of ``scan``, each a pair of points
+        the gripper can close on (the seed demos' width range): (indices [k, 2], points [k, 2, 3])."""
+        import torch
+
+        from vmao_model.data import rgb_to_float
+        from vmao_model.sampling import sample_contact_tuples
+
+        xyz, rgb = torch.as_tensor(scan.xyz, dtype=torch.float32), rgb_to_float(scan.rgb)
+        gen = torch.Generator().manual_seed(int(np.random.SeedSequence([self.seed, stream]).generate_state(1)[0]))
+        out = {}
+        for i in parts:
+            mask = torch.as_tensor(scan.affordance & (scan.part == i))
+            if not bool(mask.any()):
+                raise VmaoError(f"seed {self.seed}: part {self.scene.part_names[i]!r} has no affordance points "
+                                f"in scan {len(self.scans) - 1}")
+            idx, pts = sample_contact_tuples(self.model, xyz, rgb, mask, k, generator=gen, width=self.width)
+            out[i] = (idx.numpy(), pts.numpy())
+        return out
+
+    def contact(self, part: int, draw: tuple[np.ndarray, np.ndarray], a: int):
+        """Draw ``a`` as a :class:`ContactTuple` in the part frame of the latest scan's estimate."""
+        from vmao_data.control import ContactTuple
+
+        T = self.estimates[-1][self.scene.part_names[part]]
+        idx, pts = draw
+        f1, f2 = (T[:3, :3].T @ (pts[a, k].astype(np.float64) - T[:3, 3]) for k in (0, 1))
+        return ContactTuple(part, f1, f2, int(idx[a, 0]), int(idx[a, 1]))
+
+    def before_group(self, contacts_of_arm):
+        """The ``before_group`` hook: a fresh scan of ``sim.d``, one draw per arm of the group."""
+        from vmao_data.control import EpisodeFailure
+        from vmao_data.pose_estimation import PoseEstimationError
+
+        def hook(sim, g, group):
+            try:
+                scan = self.scan(sim.d)
+            except PoseEstimationError as e:  # the run's outcome, not a crash of the evaluation
+                raise EpisodeFailure("perception_failed", f"scan before group {g}: {e}") from None
+            parts = [contacts_of_arm[k].part for k in group]
+            draws = self.draws(scan, parts, 1, stream=g)
+            new = {k: self.contact(contacts_of_arm[k].part, draws[contacts_of_arm[k].part], 0) for k in group}
+            self.drawn.update({k: (c, len(self.scans) - 1) for k, c in new.items()})
+            return new
+        return hook
+
+    def _probability_map(self, scan) -> np.ndarray:
+        """[N, 2] the map to audit: the CVAE at the prior mean z = 0, or Top-1's prediction."""
+        import torch
+
+        from vmao_model.cvae import ContactCVAE
+        from vmao_model.data import rgb_to_float
+
+        xyz, rgb = torch.as_tensor(scan.xyz, dtype=torch.float32), rgb_to_float(scan.rgb)
+        with torch.no_grad():
+            latent = self.model.cfg.latent_dim if isinstance(self.model, ContactCVAE) else 0
+            out = (self.model(xyz[None], rgb[None], z=torch.zeros(1, latent)) if latent
+                   else self.model(xyz[None], rgb[None]))
+        return torch.sigmoid(out.logits[0]).numpy().astype(np.float32)
+
+
 def _run_one(cfg: EvaluateConfig, r: int, cell_dir: Path) -> dict:
     import torch
 
     from vmao_data.control import EpisodeConfig, assign_arms, run_episode
     from vmao_data.explore import trial_seed
-    from vmao_data.control import ContactTuple
-    from vmao_data.pose_estimation import ICPEstimator, OracleEstimator
-    from vmao_data.scan import ScanConfig, scan_scene
+    from vmao_data.orders import grasp_groups
     from vmao_data.scene import SceneConfig, build_scene
     from vmao_model.checkpoint import load_model
-    from vmao_model.cvae import ContactCVAE
-    from vmao_model.data import rgb_to_float
 
     torch.set_num_threads(1)
     seed = trial_seed(cfg.seed, r)
     scene = build_scene(SceneConfig(asset=cfg.asset, assets_dir=cfg.assets_dir, robot=cfg.robot, n_arms=cfg.arms,
                                     seed=seed))
-    scan = scan_scene(scene, ScanConfig(width=cfg.scan_width, height=cfg.scan_height, n_points=cfg.scan_points))
-    estimator = ICPEstimator() if cfg.estimator == "icp" else OracleEstimator()
-    est = estimator.estimate(scan, scene.asset)
-    model = load_model(cfg.checkpoint)
-    xyz = torch.as_tensor(scan.xyz, dtype=torch.float32)
-    rgb = rgb_to_float(scan.rgb)
-    from vmao_model.sampling import sample_contact_tuples
-
-    # Per part: K tuples inside that part's affordance region, each a pair of points the gripper
-    # can close on (the seed demos' width range), one set of draws per run.
-    from vmao_data.affordance import grasp_width_of
-
-    width = grasp_width_of(scene.asset)
-    per_part = []
-    gen = torch.Generator().manual_seed(seed)
-    for i, name in enumerate(scene.part_names):
-        mask = torch.as_tensor(scan.affordance & (scan.part == i))
-        if not bool(mask.any()):
-            raise VmaoError(f"run {r}: part {name!r} has no affordance points in the scan")
-        idx, pts = sample_contact_tuples(model, xyz, rgb, mask, cfg.attempts, generator=gen, width=width)
-        per_part.append((idx.numpy(), pts.numpy()))
-    # The probability map to audit: the CVAE at the prior mean z = 0, or Top-1's prediction. [N, 2]
-    with torch.no_grad():
-        latent = model.cfg.latent_dim if isinstance(model, ContactCVAE) else 0
-        out = model(xyz[None], rgb[None], z=torch.zeros(1, latent)) if latent else model(xyz[None], rgb[None])
-    probs = torch.sigmoid(out.logits[0]).numpy().astype(np.float32)
-    outcome, attempts, contacts = None, 0, []
-    for a in range(cfg.attempts):
-        attempts = a + 1
-        tuples = []
-        for i, name in enumerate(scene.part_names):
-            T = est[name]
-            f1, f2 = (T[:3, :3].T @ (per_part[i][1][a, k].astype(np.float64) - T[:3, 3]) for k in (0, 1))
-            tuples.append(ContactTuple(i, f1, f2, int(per_part[i][0][a, 0]), int(per_part[i][0][a, 1])))
-        contacts = assign_arms(scene, tuples)
-        outcome = run_episode(scene, contacts, EpisodeConfig(order=cfg.order, seed=seed))
-        if outcome.cause not in ("ik_failed", "no_path") or moved_before_failure(outcome):
-            break  # resample only while nothing has moved: a failure after execution is the run's result
+    sampler = _GroupSampler(cfg, scene, load_model(cfg.checkpoint), seed)
+    try:
+        first = sampler.scan()
+        parts = list(range(len(scene.part_names)))
+        # Every part drawn on the first scan: the first group grasps its draws; a later group's are
+        # what the planner anticipates for it (room to leave) until its own scan replaces them.
+        draws = sampler.draws(first, parts, cfg.attempts, stream=0)
+        first_group = set(grasp_groups(cfg.order, len(parts))[0])
+        outcome, attempts, contacts = None, 0, []
+        for a in range(cfg.attempts):
+            attempts = a + 1
+            sampler.restart()
+            contacts = assign_arms(scene, [sampler.contact(i, draws[i], a if i in first_group else 0) for i in parts])
+            outcome = run_episode(scene, contacts, EpisodeConfig(order=cfg.order, seed=seed),
+                                  before_group=sampler.before_group(contacts))
+            if outcome.cause not in ("ik_failed", "no_path") or moved_before_failure(outcome):
+                break  # resample only while nothing has moved: a failure after execution is the run's result
+    finally:
+        sampler.close()
+    scans, estimates = sampler.scans, sampler.estimates
+    anticipated, contacts = contacts, sampler.executed(contacts)
     truth = scene.initial.part_poses
-    pose_err = [float(np.linalg.norm(est[n][:3, 3] - truth[i][:3, 3])) for i, n in enumerate(scene.part_names)]
+    pose_err = [float(np.linalg.norm(estimates[0][n][:3, 3] - truth[i][:3, 3])) for i, n in enumerate(scene.part_names)]
     stem = cell_dir / f"run_{r:04d}"
-    save_npz(stem.with_suffix(".npz"), xyz=scan.xyz, rgb=scan.rgb, part=scan.part, affordance=scan.affordance,
-             probability=probs)
+    save_npz(stem.with_suffix(".npz"), xyz=np.stack([s.xyz for s in scans]), rgb=np.stack([s.rgb for s in scans]),
+             part=np.stack([s.part for s in scans]), affordance=np.stack([s.affordance for s in scans]),
+             probability=np.stack(sampler.maps))
     (stem.with_suffix(".json")).write_text(json.dumps({
         "asset": cfg.asset, "robot": cfg.robot, "arms": cfg.arms, "order": cfg.order, "seed": seed, "run": r,
         "contacts": [{"part": scene.part_names[c.part], "finger1": list(map(float, c.finger1)),
-                      "finger2": list(map(float, c.finger2))} for c in contacts],
+                      "finger2": list(map(float, c.finger2)), "scan": g,
+                      # what the planner anticipated for this arm until its own scan (the earlier
+                      # groups planned around it): a replay starts from it to be exact
+                      **({"anticipated": {"finger1": list(map(float, a.finger1)),
+                                          "finger2": list(map(float, a.finger2))}} if a is not c else {})}
+                     for (c, g), a in zip(contacts, anticipated)],
+        "scans": len(scans),
         "outcome": {"success": outcome.success, "cause": outcome.cause, "detail": outcome.detail},
         "attempts": attempts, "pose_estimate_error_m": pose_err, "probability": stem.with_suffix(".npz").name,
     }, indent=2, sort_keys=True))
     return {"run": r, "seed": seed, "success": outcome.success, "cause": outcome.cause, "attempts": attempts,
-            "max_part_error_m": float(outcome.part_errors[:, 0].max()),
+            "scans": len(scans), "max_part_error_m": float(outcome.part_errors[:, 0].max()),
             "max_pose_estimate_error_m": max(pose_err), "sim_seconds": outcome.sim_seconds,
             "wall_seconds": outcome.wall_seconds}
 

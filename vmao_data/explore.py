@@ -123,16 +123,17 @@ class ExploreProgress:
         return max(eta, 0.0)
 
 
-POOL_FIELDS = ("initial_part_poses", "contact_points", "contact_part")  # what pool_entry reads
+POOL_FIELDS = ("scan_part_poses", "contact_points", "contact_part", "contact_scan")  # what pool_entry reads
 
 
 def pool_entry(record: EpisodeRecord) -> PartTuple:
     """A stored success as a pool tuple (part frame), computed from the stored arrays so that a
-    fresh run and a resumed run build the same pool."""
-    poses = record.initial_part_poses  # [P, 7] xyz + quat wxyz
-    out: list = [None] * poses.shape[0]
+    fresh run and a resumed run build the same pool. Each arm's contact points are in the world
+    frame of the scan its group saw, so they go back to the part frame with that scan's part pose."""
+    out: list = [None] * record.scan_part_poses.shape[1]
     for arm in range(record.contact_points.shape[0]):
         part = int(record.contact_part[arm])
+        poses = record.scan_part_poses[int(record.contact_scan[arm])]  # [P, 7] xyz + quat wxyz
         R = rotmat(poses[part, 3:].astype(np.float64))  # MuJoCo's routines: the same bits on every CPU
         f1, f2 = (t_matmul(R, record.contact_points[arm, k].astype(np.float64) - poses[part, :3]) for k in (0, 1))
         out[part] = (f1, f2)

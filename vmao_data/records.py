@@ -27,11 +27,10 @@ from pathlib import Path
 
 import numpy as np
 
-from vmao_data.dataset import CAUSES, FIELDS, Dataset, DatasetError
+from vmao_data.dataset import CAUSES, Dataset, DatasetError
 from vmao_data.manifest import dumps_canonical
 
 DIGEST_HEX = 8
-HASHED = tuple(f.name for f in FIELDS if f.hashed)
 OUTCOME = ("sim_steps", "part_errors", "final_part_poses")  # stored with their values: "by how much"
 SHOW_EPISODES = 10  # differing episodes described one by one
 
@@ -68,7 +67,7 @@ def describe_version(ds: Dataset, pipeline: str, pipeline_sha256: str, code: dic
     content = ds.content_hash()
     n = len(ds)
     block = ds.read_block(0, n, ("episode_id", "cause", "checksum", *OUTCOME))
-    cols = [i for i, f in enumerate(FIELDS) if f.hashed]
+    cols = [i for i, f in enumerate(ds.fields) if f.hashed]
     episodes = [{"id": int(block["episode_id"][j]), "cause": CAUSES[int(block["cause"][j])],
                  "sim_steps": int(block["sim_steps"][j]),
                  "part_errors": block["part_errors"][j].tolist(),
@@ -82,7 +81,7 @@ def describe_version(ds: Dataset, pipeline: str, pipeline_sha256: str, code: dic
               "snapshot_id": ds.snapshot_id, "pipeline": pipeline, "pipeline_sha256": pipeline_sha256,
               "code": {k: code[k] for k in ("version", "source_sha256") if k in code}, "numerics": numerics,
               "digests": f"{tag}.episodes.json"}
-    digests = {"format": "vmao.episode-digests", "tag": tag, "content_hash": content, "fields": list(HASHED),
+    digests = {"format": "vmao.episode-digests", "tag": tag, "content_hash": content, "fields": [f.name for f in ds.fields if f.hashed],
                "episodes": episodes}
     return record, digests
 

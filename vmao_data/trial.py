@@ -1,7 +1,9 @@
 """One exploration trial (the body of Algorithm 1's loop) and the worker state that makes it cheap.
 
 ``TrialRunner().run(TrialConfig, i, pool) -> TrialOutput``: trial i places its scene, picks and
-perturbs a pool tuple, scans, executes and records (an :class:`EpisodeRecord`). Everything trial i
+perturbs a pool tuple, scans, executes and records (an :class:`EpisodeRecord`); before each later
+grasp group the episode stops to be scanned again (the scene that group meets, paper 3.2), and
+each arm's contacts are located in its group's scan. Everything trial i
 draws comes from ``(seed, i)`` alone (:func:`trial_seed`), so the record does not depend on which
 worker ran it, or on what that worker ran before.
 
@@ -21,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vmao_data.control import ContactTuple, EpisodeConfig, Outcome, assign_arms, run_episode
+from vmao_data.control import ContactTuple, EpisodeConfig, Outcome, assign_arms, grasp_groups, run_episode
 from vmao_data.control.linalg import quat
 from vmao_data.dataset import EpisodeRecord
 from vmao_data.errors import VmaoError
@@ -140,18 +142,25 @@ class TrialRunner:
             tuple_ = perturb_contacts(rng, pool[int(rng.integers(len(pool)))], cloud, cfg.radius)
         contacts = assign_arms(scene, [ContactTuple(p, f1, f2) for p, (f1, f2) in enumerate(tuple_)])
         t2 = time.perf_counter()
-        scan = scan_scene(scene, ScanConfig(width=cfg.scan_width, height=cfg.scan_height, n_points=cfg.scan_points),
-                          renderer=renderer)
+        scan_cfg = ScanConfig(width=cfg.scan_width, height=cfg.scan_height, n_points=cfg.scan_points)
+        scans = [scan_scene(scene, scan_cfg, renderer=renderer)]
         t3 = time.perf_counter()
-        outcome = run_episode(scene, contacts, EpisodeConfig(order=cfg.order, seed=s))
+        later_scan_s = 0.0
+
+        def scan_before_group(sim, g, group):
+            """Scan the scene the group meets (the earlier groups' parts lifted); contacts stay."""
+            nonlocal later_scan_s
+            t = time.perf_counter()
+            scans.append(scan_scene(scene, scan_cfg, data=sim.d, renderer=renderer))
+            later_scan_s += time.perf_counter() - t
+
+        outcome = run_episode(scene, contacts, EpisodeConfig(order=cfg.order, seed=s), before_group=scan_before_group)
         t4 = time.perf_counter()
-        init = scene.initial.part_poses
-        world = np.array([c.world(init[c.part]) for c in contacts])  # [A, 2, 3]
-        index = np.array([[int(np.argmin(np.linalg.norm(scan.xyz - p, axis=1))) for p in arm] for arm in world])
-        record = _record(i, s, scan, world, index, contacts, scene, outcome, time.perf_counter() - t0)
+        record = _record(i, s, scans, contacts, scene, cfg.order, outcome, time.perf_counter() - t0)
         t5 = time.perf_counter()
-        phases = {"compile": compile_s, "build": t1 - t0 - compile_s, "scan": t3 - t2, "plan": outcome.plan_seconds,
-                  "simulate": t4 - t3 - outcome.plan_seconds, "other": (t2 - t1) + (t5 - t4)}
+        phases = {"compile": compile_s, "build": t1 - t0 - compile_s, "scan": t3 - t2 + later_scan_s,
+                  "plan": outcome.plan_seconds, "simulate": t4 - t3 - outcome.plan_seconds - later_scan_s,
+                  "other": (t2 - t1) + (t5 - t4)}
         return TrialOutput(record, phases)
 
     def _template(self, scene_cfg, width: int, height: int):
@@ -187,11 +196,29 @@ def _pose7(T: np.ndarray) -> np.ndarray:
     return np.concatenate([T[:3, 3], quat(T[:3, :3])])
 
 
-def _record(i, s, scan, world, index, contacts, scene, outcome: Outcome, wall: float) -> EpisodeRecord:
+def _record(i, s, scans, contacts, scene, order: str, outcome: Outcome, wall: float) -> EpisodeRecord:
+    """The trial's record: scan g is the one group g saw (fewer when the episode ended early: the
+    missing ones are zeros, and their arms' contacts are located in the last scan taken)."""
+    from vmao_data.orders import group_of_part
+
+    n_groups = len(grasp_groups(order, len(scene.part_names)))
+    group = group_of_part(order, len(scene.part_names))
+    scan_of_arm = np.array([min(group[c.part], len(scans) - 1) for c in contacts], np.int16)
+    world = np.array([c.world(scans[g].part_poses[c.part]) for c, g in zip(contacts, scan_of_arm)])  # [A, 2, 3]
+    index = np.array([[int(np.argmin(np.linalg.norm(scans[g].xyz - p, axis=1))) for p in arm]
+                      for arm, g in zip(world, scan_of_arm)])
+
+    def stacked(get, dtype):
+        a = [np.asarray(get(sc), dtype) for sc in scans]
+        return np.stack(a + [np.zeros_like(a[0])] * (n_groups - len(a)))
+
     return EpisodeRecord(
-        episode_id=i, seed=s, scan_xyz=scan.xyz.astype(np.float32), scan_rgb=scan.rgb, scan_part=scan.part,
+        episode_id=i, seed=s, scan_xyz=stacked(lambda sc: sc.xyz, np.float32),
+        scan_rgb=stacked(lambda sc: sc.rgb, np.uint8), scan_part=stacked(lambda sc: sc.part, np.int16),
         contact_points=world.astype(np.float32), contact_index=index.astype(np.int32),
-        contact_part=np.array([c.part for c in contacts], np.int16), success=outcome.success, cause=outcome.cause,
+        contact_part=np.array([c.part for c in contacts], np.int16), contact_scan=scan_of_arm,
+        scan_part_poses=stacked(lambda sc: [_pose7(T) for T in sc.part_poses], np.float64), scans_taken=len(scans),
+        success=outcome.success, cause=outcome.cause,
         initial_part_poses=np.stack([_pose7(T) for T in scene.initial.part_poses]),
         goal_part_poses=np.stack([_pose7(T) for T in scene.goal.part_poses]),
         final_part_poses=np.stack([_pose7(T) for T in outcome.final_part_poses]),

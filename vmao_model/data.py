@@ -26,7 +26,7 @@ from .geometry import Geometry
 from .labels import contact_labels_batch
 
 # Small per-episode fields read once for the whole dataset; scans are read per batch.
-INDEX_FIELDS = ("episode_id", "success", "contact_points", "contact_part")
+INDEX_FIELDS = ("episode_id", "success", "contact_points", "contact_part", "contact_scan")
 SCAN_FIELDS = ("scan_xyz", "scan_rgb")
 _SPLIT_STREAM, _ORDER_STREAM = 0x5911, 0x0BD3  # separate seed streams for split and batch order
 
@@ -43,8 +43,8 @@ class Samples:
     episode_id: np.ndarray  # [S] i8
     arm: np.ndarray         # [S] i8
     part: np.ndarray        # [S] i8, the object part that arm grasped
-    fingers: np.ndarray     # [S, 2, 3] f4, finger 1 / finger 2 contact points, world frame
-    scan: np.ndarray        # [S] i8, which of the episode's scans the grasp saw (0: the one scan stored today)
+    fingers: np.ndarray     # [S, 2, 3] f4, finger 1 / finger 2 contact points, world frame of that scan
+    scan: np.ndarray        # [S] i8, which of the episode's scans the grasp saw (its group's, paper 3.2)
 
     def __len__(self) -> int:
         return len(self.position)
@@ -94,7 +94,7 @@ def successful_samples(ds: Dataset) -> Samples:
     return Samples(position=position, episode_id=np.asarray(block["episode_id"], np.int64)[position], arm=arm,
                    part=np.asarray(block["contact_part"], np.int64)[position, arm],
                    fingers=np.asarray(block["contact_points"], np.float32)[position, arm],
-                   scan=np.zeros(len(position), np.int64))
+                   scan=np.asarray(block["contact_scan"], np.int64)[position, arm])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -162,20 +162,23 @@ class ContactData:
     def __len__(self) -> int:
         return len(self.samples)
 
-    def scan(self, position: int) -> tuple[np.ndarray, np.ndarray]:
-        """``scan_xyz [N, 3] f4``, ``scan_rgb [N, 3] u1`` of the episode at dataset row ``position``."""
+    def scan(self, position: int, scan: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """``scan_xyz [N, 3] f4``, ``scan_rgb [N, 3] u1``: scan ``scan`` of the episode at dataset row
+        ``position`` (its grasp groups' scans, in order)."""
         block = self.ds.read_block(int(position), int(position) + 1, SCAN_FIELDS)
-        return block["scan_xyz"][0], block["scan_rgb"][0]
+        return block["scan_xyz"][0, scan], block["scan_rgb"][0, scan]
 
     def batch(self, idx) -> Batch:
-        """The samples ``idx`` (indices into ``self.samples``) as one batch; each scan is read once."""
+        """The samples ``idx`` (indices into ``self.samples``) as one batch, each on the scan its
+        grasp saw; each (episode, scan) is read once."""
         s = self.samples.take(idx)
-        scans = {int(p): self.scan(p) for p in np.unique(s.position)}
-        xyz = torch.from_numpy(np.stack([scans[int(p)][0] for p in s.position]))
-        rgb = rgb_to_float(np.stack([scans[int(p)][1] for p in s.position]))
+        keys = list(zip(s.position.tolist(), s.scan.tolist()))
+        scans = {k: self.scan(*k) for k in dict.fromkeys(keys)}
+        xyz = torch.from_numpy(np.stack([scans[k][0] for k in keys]))
+        rgb = rgb_to_float(np.stack([scans[k][1] for k in keys]))
         labels = contact_labels_batch(xyz, torch.from_numpy(s.fingers), self.sigma)
         geometry = None
         if self.geometry is not None:
             geometry = self.geometry.batch(list(zip(s.episode_id.tolist(), s.scan.tolist())),
-                                           [scans[int(p)][0] for p in s.position])
+                                           [scans[k][0] for k in keys])
         return Batch(xyz=xyz, rgb=rgb, labels=labels, episode_id=s.episode_id, arm=s.arm, geometry=geometry)

@@ -34,7 +34,7 @@ def path(tmp_path) -> Path:
 
 def test_info_tag_log_tags(path):
     info = run("info", path, "--json")
-    assert info["episodes"] == 8 and info["successes"] == 1 and info["schema_version"] == 1
+    assert info["episodes"] == 8 and info["successes"] == 1 and info["schema_version"] == 2
     assert len(info["content_hash"]) == 64 and info["config"]["asset"] == "pliers_a" and info["ref"] == "main"
     tagged = run("tag", path, "v1", "--json")
     assert tagged["tag"] == "v1" and tagged["snapshot_id"] == info["snapshot_id"]

@@ -1,4 +1,5 @@
-"""The dataset storage layer on tiny synthetic episodes (N=64 points, A=2 arms, P=2 parts, J=1 joint)."""
+"""The dataset storage layer on tiny synthetic episodes (N=64 points, A=2 arms, P=2 parts, J=1 joint,
+G=1 scan: parallel order)."""
 
 import tarfile
 from pathlib import Path
@@ -12,6 +13,7 @@ from vmao_data.dataset import (CAUSES, FIELD_NAMES, CorruptDatasetError, Dataset
 from vmao_data.dataset_bundle import BundleError, export_bundle, import_bundle, write_index
 
 N, A, P, J = 64, 2, 2, 1
+G = 1  # scans per episode: one grasp group (parallel order)
 
 
 def make_config(**kw) -> DatasetConfig:
@@ -29,12 +31,13 @@ def make_record(i: int, seed: int = 7, jitter: bool = False) -> EpisodeRecord:
     poses = rng.normal(size=(3, P, 7))
     return EpisodeRecord(
         episode_id=i, seed=seed,
-        scan_xyz=rng.normal(size=(N, 3)).astype(np.float32),
-        scan_rgb=rng.integers(0, 256, (N, 3), dtype=np.uint8),
-        scan_part=rng.integers(-1, P, N).astype(np.int16),
+        scan_xyz=rng.normal(size=(G, N, 3)).astype(np.float32),
+        scan_rgb=rng.integers(0, 256, (G, N, 3), dtype=np.uint8),
+        scan_part=rng.integers(-1, P, (G, N)).astype(np.int16),
         contact_points=rng.normal(size=(A, 2, 3)).astype(np.float32),
         contact_index=rng.integers(0, N, (A, 2)).astype(np.int32),
         contact_part=rng.integers(0, P, A).astype(np.int16),
+        contact_scan=np.zeros(A, np.int16), scan_part_poses=rng.normal(size=(G, P, 7)), scans_taken=G,
         success=cause == "success", cause=cause,
         initial_part_poses=poses[0], goal_part_poses=poses[1], final_part_poses=poses[2],
         initial_joints=rng.normal(size=J), goal_joints=rng.normal(size=J), final_joints=rng.normal(size=J),
@@ -67,7 +70,7 @@ def ds(tmp_path):
 def test_round_trip_every_field(ds):
     again = open_dataset(ds.location)
     assert len(again) == 10 and again.episode_ids().tolist() == list(range(10))
-    assert again.config == make_config() and again.schema_version == 1
+    assert again.config == make_config() and again.schema_version == 2
     for i in range(10):
         assert_same(again.read(i), make_record(i))
     r = again.read(3)
@@ -240,8 +243,8 @@ def test_bad_inputs(tmp_path):
     with pytest.raises(DatasetError, match="episode 1 is already in dataset"):
         d.append(make_records([1, 2]))
     bad = make_record(5)
-    bad.scan_xyz = bad.scan_xyz[:10]
-    with pytest.raises(DatasetError, match=r"episode 5: scan_xyz has shape \(10, 3\), expected \(64, 3\)"):
+    bad.scan_xyz = bad.scan_xyz[:, :10]
+    with pytest.raises(DatasetError, match=r"episode 5: scan_xyz has shape \(1, 10, 3\), expected \(1, 64, 3\)"):
         d.append([bad])
     bad = make_record(5)
     bad.cause = "exploded"
@@ -296,3 +299,38 @@ def test_kill_9_loses_no_committed_batch(tmp_path):
     done = set(ds.episode_ids().tolist())
     ds.append(make_records([i for i in range(n + 8) if i not in done]))  # resume
     assert ds.episode_ids().tolist() == list(range(n + 8))
+
+
+def test_schema_version_1_stays_readable_in_the_current_shapes(tmp_path):
+    """A dataset written with version 1 (one scan per episode, taken before anything moved) reads as
+    version 2: one scan, every arm's contacts on it, its part poses the initial ones."""
+    old = create_dataset(tmp_path / "v1", make_config(order="sequential"), schema_version=1)
+    recs = make_records([0, 1])
+    for r in recs:  # version 1's shapes: [N, 3] scans, no per-scan fields
+        r.scan_xyz, r.scan_rgb, r.scan_part = r.scan_xyz[0], r.scan_rgb[0], r.scan_part[0]
+    old.append(recs)
+    ds = open_dataset(tmp_path / "v1")
+    assert ds.schema_version == 1 and ds.verify().ok and ds.summary(with_hash=False)["schema_version"] == 1
+    assert ds.content_hash() == open_dataset(tmp_path / "v1").content_hash()
+    got = ds.read(1)
+    assert got.scan_xyz.shape == (1, N, 3) and got.scan_part.shape == (1, N) and got.scans_taken == 1
+    assert np.array_equal(got.scan_xyz[0], recs[1].scan_xyz) and got.contact_scan.tolist() == [0] * A
+    assert np.array_equal(got.scan_part_poses[0], recs[1].initial_part_poses)
+    block = ds.read_block(0, 2, ("scan_rgb", "contact_scan", "scans_taken"))
+    assert block["scan_rgb"].shape == (2, 1, N, 3) and block["contact_scan"].shape == (2, A)
+    with pytest.raises(DatasetError, match="schema_version 1; this vmao writes 2"):
+        create_dataset(tmp_path / "v1", make_config(order="sequential"), exist_ok=True)
+    new = create_dataset(tmp_path / "v2", make_config(order="sequential"))
+    with pytest.raises(DatasetError, match=r"schema_version 1\) into .* \(schema_version 2\)"):
+        new.copy_version(ds, "copy", {})
+    with pytest.raises(DatasetError, match="this vmao reads 1, 2"):
+        create_dataset(tmp_path / "v9", make_config(), schema_version=9)
+
+
+def test_sequential_episodes_hold_one_scan_per_grasp_group(tmp_path):
+    cfg = make_config(order="sequential", parts=2)
+    assert cfg.scans == 2 and make_config(order="parallel").scans == 1
+    ds = create_dataset(tmp_path / "seq", cfg)
+    r = make_record(0)
+    with pytest.raises(DatasetError, match=r"scan_xyz has shape \(1, 64, 3\), expected \(2, 64, 3\)"):
+        ds.append([r])

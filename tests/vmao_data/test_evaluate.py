@@ -53,8 +53,11 @@ def test_table_counts_match_recorded_outcomes(catalog_assets, checkpoint, tmp_pa
     assert f"{100 * r.successes / 2:.1f} [" in table and "(n=2)" in table
     first = json.loads(episodes[0].read_text())
     assert len(first["contacts"]) == 2 and first["attempts"] >= 1
-    probs = np.load(out / "episodes" / r.cell / first["probability"])["probability"]
-    assert probs.shape == (N, 2) and ((0 <= probs) & (probs <= 1)).all()
+    z = np.load(out / "episodes" / r.cell / first["probability"])
+    s = first["scans"]  # one per grasp group the run reached (sequential: 1 or 2)
+    assert s in (1, 2) and z["xyz"].shape == (s, N, 3) and z["part"].shape == (s, N)
+    assert z["probability"].shape == (s, N, 2) and ((0 <= z["probability"]) & (z["probability"] <= 1)).all()
+    assert sorted(c["scan"] for c in first["contacts"]) == list(range(s)) + [0] * (2 - s)
 
 
 def test_evaluate_cli_bad_input(catalog_assets, checkpoint, tmp_path):
@@ -134,9 +137,9 @@ def test_a_failure_after_execution_is_not_retried(catalog_assets, checkpoint, tm
     real = control.run_episode
     calls = []
 
-    def later_group_fails(scene, contacts, cfg, observer=None):
+    def later_group_fails(scene, contacts, cfg, observer=None, before_group=None):
         # the real episode (its arms move), reported as if its last group found no path afterwards
-        out = real(scene, contacts, cfg, observer)
+        out = real(scene, contacts, cfg, observer, before_group)
         calls.append(moved_before_failure(out))
         out.cause, out.success = "no_path", False
         return out
@@ -152,3 +155,40 @@ def test_a_failure_after_execution_is_not_retried(catalog_assets, checkpoint, tm
         events = [(0.0, "end", "no_path")]
 
     assert not moved_before_failure(Unplanned())
+
+
+def test_a_later_group_draws_on_a_fresh_scan_of_the_scene_it_meets(catalog_assets, checkpoint, tmp_path):
+    """Paper 3.2's factorisation: the second group's contacts come from a scan taken once the first
+    group has lifted its part; that scan differs from the first where the part moved. The first group
+    grasps a seed demo here (the tiny model's draws rarely hold), so the episode gets that far."""
+    from vmao_data.control import EpisodeConfig, demo_contacts, run_episode
+    from vmao_data.evaluate import _GroupSampler
+    from vmao_data.explore import trial_seed
+    from vmao_data.scene import SceneConfig, build_scene
+    from vmao_model.checkpoint import load_model
+
+    cfg = EvaluateConfig(checkpoint=checkpoint, asset="pliers_b", out=tmp_path, assets_dir=catalog_assets,
+                         estimator="oracle", scan_points=N, scan_width=160, scan_height=120)
+    seed = trial_seed(1000, 0)
+    scene = build_scene(SceneConfig(asset="pliers_b", assets_dir=catalog_assets, seed=seed))
+    sampler = _GroupSampler(cfg, scene, load_model(checkpoint), seed)
+    try:
+        first = sampler.scan()
+        contacts = demo_contacts(scene, 0, "sequential")
+        out = run_episode(scene, contacts, EpisodeConfig(order="sequential", seed=seed),
+                          before_group=sampler.before_group(contacts))
+    finally:
+        sampler.close()
+    assert [p for _, p, _ in out.events][:5] == ["transit", "approach", "close", "lift", "hold"]
+    assert len(sampler.scans) == 2
+    second = sampler.scans[1]
+    root = scene.part_names.index(scene.asset["root"])
+    lifted = second.part_poses[root][2, 3] - first.part_poses[root][2, 3]
+    assert lifted > 0.02  # the first group lifted the root part before the second scan
+    # the root's observed points rose with it; the table's stayed where they were
+    assert np.median(second.xyz[second.part == root][:, 2]) - np.median(first.xyz[first.part == root][:, 2]) > 0.02
+    table = lambda s: s.xyz[s.part < 0][:, 2].min()  # noqa: E731
+    assert abs(table(second) - table(first)) < 0.01
+    (arm, (contact, scan_index)), = sampler.drawn.items()
+    assert scan_index == 1 and contact.part != root and contacts[arm].part == contact.part
+    assert second.part[contact.index1] == contact.part and second.part[contact.index2] == contact.part

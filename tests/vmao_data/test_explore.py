@@ -61,9 +61,24 @@ def test_same_content_with_one_two_workers_ray_and_a_model_built_per_trial(catal
     assert [int(i) for i in ds.episode_ids()] == [0, 1, 2, 3]
     assert len(ds.log()) >= 2  # one commit per round of 2 (plus the creation)
     rec = ds.read(0)
-    assert rec.scan_xyz.shape == (256, 3) and rec.contact_points.shape == (2, 2, 3)
+    assert rec.scan_xyz.shape == (2, 256, 3) and rec.contact_points.shape == (2, 2, 3)  # sequential: 2 scans
     assert rec.cause in ("success", "ik_failed", "no_path", "grasp_missed", "slipped", "arms_collided",
                          "goal_not_reached", "timeout")
+    # Scan per grasp group (paper 3.2): in an episode that reached its second group, the second scan
+    # shows the root part lifted, and the second arm's contacts index that scan, on its part.
+    reached = [ds.read(int(i)) for i in ds.episode_ids() if ds.read(int(i)).scans_taken == 2]
+    assert reached, "no episode of the small run reached its second grasp group"
+    for rec in reached:
+        root = int(rec.contact_part[0]) if rec.contact_scan[0] == 0 else int(rec.contact_part[1])
+        second = int(np.flatnonzero(rec.contact_scan == 1)[0])
+        assert rec.scan_part_poses[1, root, 2] - rec.scan_part_poses[0, root, 2] > 0.02  # lifted between the scans
+        z = [np.median(rec.scan_xyz[g][rec.scan_part[g] == root][:, 2]) for g in (0, 1)]
+        assert z[1] - z[0] > 0.02
+        on = rec.scan_part[1][rec.contact_index[second]]
+        assert (on == rec.contact_part[second]).all()
+        for f in (0, 1):  # the nearest point of the second scan to the finger's contact point there
+            d = np.linalg.norm(rec.scan_xyz[1] - rec.contact_points[second, f], axis=1)
+            assert rec.contact_index[second, f] == np.argmin(d) and d.min() < 0.02
 
 
 def test_kill_during_exploration_then_resume(catalog_assets, tmp_path):
@@ -171,9 +186,11 @@ def fake_record(i: int, success: bool, pool_size: int, key: str):
 
     poses = np.tile([0.1 * i, 0.0, 0.8, 1.0, 0.0, 0.0, 0.0], (2, 1))
     z = np.zeros
-    return EpisodeRecord(episode_id=i, seed=i, scan_xyz=z((4, 3), np.float32), scan_rgb=z((4, 3), np.uint8),
-                         scan_part=z(4, np.int16), contact_points=np.full((2, 2, 3), 0.01 * i, np.float32),
-                         contact_index=z((2, 2), np.int32), contact_part=np.array([0, 1], np.int16), success=success,
+    return EpisodeRecord(episode_id=i, seed=i, scan_xyz=z((2, 4, 3), np.float32), scan_rgb=z((2, 4, 3), np.uint8),
+                         scan_part=z((2, 4), np.int16), contact_points=np.full((2, 2, 3), 0.01 * i, np.float32),
+                         contact_index=z((2, 2), np.int32), contact_part=np.array([0, 1], np.int16),
+                         contact_scan=np.array([0, 1], np.int16), scan_part_poses=np.stack([poses, poses]),
+                         scans_taken=2, success=success,
                          cause=key, initial_part_poses=poses, goal_part_poses=poses, final_part_poses=poses,
                          initial_joints=z(1), goal_joints=z(1), final_joints=z(1), part_errors=z((2, 2)),
                          sim_steps=pool_size)

@@ -67,6 +67,11 @@ def _table(rrd, contents: str, recording=None):
     return t.drop([c for c in ("log_time",) if c in t.column_names])
 
 
+def _points(table, entity: str) -> list[np.ndarray]:
+    """Each row's ``Position3D`` of ``entity`` ([n, 3] f4)."""
+    return [np.array(row, np.float32) for row in table.column(f"{entity}:Position3D").to_pylist()]
+
+
 def _seconds(table) -> np.ndarray:
     """[T] the sim_time column in seconds (read as int64 ns: pyarrow's timedelta wants whole microseconds)."""
     import pyarrow as pa
@@ -112,9 +117,17 @@ def test_view_dataset_episode_replays_and_writes_a_valid_rrd(tiny, catalog_asset
     assert out["replayed_cause"] == out["stored_cause"] and out["cause_matches"] is True
     assert out["replayed"]["final_pose_deviation_m"] < 1e-6
     assert out["contacts_snapped"] == 4 and out["scan_reproduced"] is True
-    assert out["probability"]["checkpoint"]["samples"] == 3
-    # 5 samples per simulated second (and the end state), 1 video frame per second (and t = 0)
+    # one scan per grasp group (sequential, 2 parts): the second re-taken when group 1 starts, after
+    # group 0 lifted its part; both are the stored ones bit for bit, the model's map and samples on each
+    rec = tiny["record"]
+    assert rec.scans_taken == 2 and rec.contact_scan.tolist() == [0, 1]
+    assert [(s["group"], s["stored"], s["reproduced"]) for s in out["scans"]] == [(0, True, True), (1, True, True)]
+    t1 = out["scans"][1]["sim_time"]
     sim = out["replayed"]["sim_seconds"]
+    assert out["scans"][0]["sim_time"] == 0 and min(e["time"] for e in out["replayed"]["events"]
+                                                    if e["phase"] == "lift") < t1 < sim
+    assert out["probability"]["checkpoint"]["samples"] == [3, 3]
+    # 5 samples per simulated second (and the end state), 1 video frame per second (and t = 0)
     assert abs(out["replayed"]["samples"] - (5 * sim + 2)) <= 2, out["replayed"]
     assert abs(out["replayed"]["video_frames"] - (sim + 1)) <= 1, out["replayed"]
     phases = [e["phase"] for e in out["replayed"]["events"]]
@@ -138,6 +151,43 @@ def test_view_dataset_episode_replays_and_writes_a_valid_rrd(tiny, catalog_asset
     blob = next(c for c in frames.column_names if c.endswith(":Blob"))
     jpeg = bytes([b for b in frames.column(blob).to_pylist() if b][0][0])
     assert jpeg[:2] == b"\xff\xd8"
+    # world/scan holds scan g from the start of group g: sim_time 0 and t1, timeline `scan` 0 and 1
+    scans = _table(rrd, "/world/scan", recording)
+    np.testing.assert_allclose(_seconds(scans), [0.0, t1], atol=1e-6)
+    assert recording.view(index="scan", contents="/world/scan").select().read_all().column("scan").to_pylist() == [0, 1]
+    for g, xyz in enumerate(_points(scans, "/world/scan")):
+        np.testing.assert_array_equal(xyz, rec.scan_xyz[g])
+    assert np.abs(rec.scan_xyz[1] - rec.scan_xyz[0]).max() > 0.01  # the lifted part moved between the scans
+    for k in range(2):  # each arm's contacts from the start of its scan's group, where the dataset stored them
+        table = _table(rrd, f"/world/contacts/arm{k}", recording)
+        np.testing.assert_allclose(_seconds(table), [[0.0, t1][rec.contact_scan[k]]], atol=1e-6)
+        np.testing.assert_allclose(_points(table, f"/world/contacts/arm{k}")[0], rec.contact_points[k], atol=1e-6)
+    for entity in ("/world/probability/finger1", "/world/probability/samples"):
+        np.testing.assert_allclose(_seconds(_table(rrd, entity, recording)), [0.0, t1], atol=1e-6, err_msg=entity)
+
+
+def test_view_version1_dataset_episode(tiny, catalog_assets, tmp_path):
+    """A version-1 dataset (one scan, of the initial state; contacts there): read as G = 1, the replay is the
+    episode, the stored scan is reproduced and the replay's scan before group 1 is logged as the viewer's own."""
+    import dataclasses
+
+    from vmao_data.dataset import create_dataset
+
+    rec = tiny["record"]
+    exact = view(ViewConfig(dataset=tiny["path"], episode=tiny["episode"], assets_dir=catalog_assets,
+                            save=tmp_path / "quick.rrd", replay=False, cameras=False))
+    old = dataclasses.replace(rec, scan_xyz=rec.scan_xyz[0], scan_rgb=rec.scan_rgb[0], scan_part=rec.scan_part[0],
+                              contact_points=np.array(exact.contacts_world, np.float32))  # at the initial state
+    path = tmp_path / "v1"
+    create_dataset(path, open_dataset(tiny["path"]).config, schema_version=1).append([old])
+    assert open_dataset(str(path)).schema_version == 1
+    out = view(ViewConfig(dataset=str(path), episode=tiny["episode"], assets_dir=catalog_assets,
+                          save=tmp_path / "v1.rrd", hz=5, video_fps=0, cameras=False))
+    assert out.cause_matches is True and out.contacts_snapped == 4 and out.scan_reproduced is True
+    assert [(s["stored"], s["reproduced"]) for s in out.scans] == [(True, True), (False, None)]
+    _verify(tmp_path / "v1.rrd")
+    scans = _table(tmp_path / "v1.rrd", "/world/scan")
+    np.testing.assert_array_equal(_points(scans, "/world/scan")[1], rec.scan_xyz[1])  # the same scan v2 stores
 
 
 COLLIDE = {"arm_clearance": -0.1}  # the planner lets the arms come 10 cm into each other
@@ -286,15 +336,25 @@ def test_view_evaluation_run_with_probability_map(tiny, catalog_assets, tmp_path
     exact = view(ViewConfig(dataset=tiny["path"], episode=tiny["episode"], assets_dir=catalog_assets,
                             save=tmp_path / "quick.rrd", replay=False, cameras=False))
     assert exact.replayed is None and exact.cause_matches is None and exact.contacts_snapped == 4
+    # without a replay the stored scans are still logged; only the first can be compared, and group 1's start
+    # is unknown: its scan is on the timeline `scan` alone
+    assert [(s["sim_time"], s["reproduced"]) for s in exact.scans] == [(0.0, True), (None, None)]
+    assert exact.scan_reproduced is True
     _verify(tmp_path / "quick.rrd")
+    quick = rr.dataframe.load_recording(str(tmp_path / "quick.rrd"))
+    assert quick.view(index="scan", contents="/world/scan").select().read_all().column("scan").to_pylist() == [0, 1]
+    np.testing.assert_allclose(_seconds(_table(None, "/world/scan", quick)), [0.0])
     folder = tmp_path / "eval"
     cell = folder / "episodes" / "sawyer__cvae__sequential__pliers_b"  # the evaluator's layout
     cell.mkdir(parents=True)
-    probs = np.random.default_rng(0).uniform(size=(len(rec.scan_xyz), 2)).astype(np.float32)
-    np.savez(cell / "run_0003.npz", probability=probs, xyz=rec.scan_xyz, rgb=rec.scan_rgb)
+    # the evaluator's npz: one scan per group reached, [G, N, ...]; each contact names the scan it was drawn on
+    G, N = int(rec.scans_taken), rec.scan_xyz.shape[1]
+    probs = np.random.default_rng(0).uniform(size=(G, N, 2)).astype(np.float32)
+    np.savez(cell / "run_0003.npz", probability=probs, xyz=rec.scan_xyz[:G], rgb=rec.scan_rgb[:G])
     wrong = "timeout" if rec.cause != "timeout" else "no_path"
     run = {"asset": "pliers_b", "robot": "sawyer", "arms": 2, "order": "sequential", "seed": int(rec.seed),
-           "contacts": exact.contacts, "outcome": {"success": False, "cause": wrong, "detail": "x"},
+           "contacts": [{**c, "scan": int(g)} for c, g in zip(exact.contacts, rec.contact_scan)],
+           "outcome": {"success": False, "cause": wrong, "detail": "x"},
            "probability": "run_0003.npz", "scan": {"width": 160, "height": 120, "n_points": 256}}
     (cell / "run_0003.json").write_text(json.dumps(run))
     rrd = tmp_path / "run.rrd"
@@ -305,18 +365,45 @@ def test_view_evaluation_run_with_probability_map(tiny, catalog_assets, tmp_path
     assert out["source"] == "evaluation" and out["episode"]["file"] == str(cell / "run_0003.json")
     assert out["stored_cause"] == wrong and out["replayed_cause"] == rec.cause and out["cause_matches"] is False
     assert any("REPLAY DIFFERS" in n for n in out["notes"])
-    assert out["scan_reproduced"] is True
-    # the stored map, and the checkpoint's beside it
+    assert out["scan_reproduced"] is True and [s["reproduced"] for s in out["scans"]] == [True, True]
+    # the stored map, and the checkpoint's beside it, on each scan
     assert out["probability"]["stored"]["entity"] == "world/probability"
     assert out["probability"]["checkpoint"]["entity"] == "world/probability/checkpoint"
-    assert out["probability"]["checkpoint"]["samples"] == 8
+    assert out["probability"]["checkpoint"]["samples"] == [8, 8]
     _verify(rrd)
     want = EXPECTED | {"/world/probability/finger1", "/world/probability/finger2",
                        "/world/probability/checkpoint/finger1", "/world/probability/checkpoint/samples"}
     assert want <= _entities(rrd)
-    text = rr.dataframe.load_recording(str(rrd)).view(index="log_tick", contents="/outcome").select_static() \
+    recording = rr.dataframe.load_recording(str(rrd))
+    maps = _table(rrd, "/world/probability/finger1", recording)
+    np.testing.assert_allclose(_seconds(maps), [0.0, out["scans"][1]["sim_time"]], atol=1e-6)
+    for g, (xyz, p) in enumerate(zip(_points(maps, "/world/probability/finger1"),
+                                     maps.column("/world/probability/finger1:probability").to_pylist())):
+        np.testing.assert_array_equal(xyz, rec.scan_xyz[g])
+        np.testing.assert_array_equal(np.array(p, np.float32), probs[g, :, 0])
+    text = recording.view(index="log_tick", contents="/outcome").select_static() \
         .read_all().column("/outcome:Text").to_pylist()[0][0]
     assert "the replay differs" in text and wrong in text
+
+    # one scan without the G axis ([N, 3], as evaluate.py wrote before): G = 1, arms on their group's scan
+    np.savez(cell / "run_0006.npz", probability=probs[0], xyz=rec.scan_xyz[0], rgb=rec.scan_rgb[0])
+    (cell / "run_0006.json").write_text(json.dumps({**run, "contacts": exact.contacts, "probability": "run_0006.npz"}))
+    one = view(ViewConfig(evaluation=folder, run=6, assets_dir=catalog_assets, save=tmp_path / "one.rrd",
+                          replay=False, cameras=False))
+    assert [(s["sim_time"], s["reproduced"]) for s in one.scans] == [(0.0, True)] and one.scan_reproduced is True
+    np.savez(cell / "run_0007.npz", probability=probs[0], xyz=rec.scan_xyz[:G], rgb=rec.scan_rgb[:G])
+    (cell / "run_0007.json").write_text(json.dumps({**run, "probability": "run_0007.npz"}))
+    # a later group's tuple drawn on its own scan: the replay starts from the one anticipated on the first
+    # scan and swaps the drawn one in before that group plans; what is reported is what was executed
+    later = int(np.flatnonzero(np.asarray(rec.contact_scan) == 1)[0])
+    moved = [dict(c) for c in run["contacts"]]
+    moved[later]["anticipated"] = {k: [v + 0.003 for v in moved[later][k]] for k in ("finger1", "finger2")}
+    (cell / "run_0008.json").write_text(json.dumps({**run, "contacts": moved}))
+    swapped = view(ViewConfig(evaluation=folder, run=8, assets_dir=catalog_assets, save=tmp_path / "swap.rrd",
+                              cameras=False, video_fps=0.0))
+    assert swapped.contacts[later] == exact.contacts[later] and swapped.replayed["cause"] == rec.cause
+    moved[later]["anticipated"] = {"finger1": [0.0, 1.0]}
+    (cell / "run_0010.json").write_text(json.dumps({**run, "contacts": moved}))
 
     # a run that is not there, a malformed run file, a run in two cells: exit 2, one line, no recording
     (cell / "run_0004.json").write_text("{not json")
@@ -327,6 +414,8 @@ def test_view_evaluation_run_with_probability_map(tiny, catalog_assets, tmp_path
     for args, message in ((["--run", "9"], "no run 9 in evaluation"), (["--run", "4"], "not valid JSON"),
                           (["--run", "3"], "pick one with --cell"),
                           (["--run", "5"], "1 contact tuples for 2 arms"),
+                          (["--run", "7"], "expected probability [G, N, 2]"),
+                          (["--run", "10"], f"contacts[{later}].anticipated needs 'finger1', 'finger2'"),
                           (["--run", "3", "--cell", "nope"], "no run 3 in cell 'nope'")):
         bad = tmp_path / "bad.rrd"
         r = CliRunner().invoke(app, ["view", "--evaluation", str(folder), *args, "--save", str(bad),
@@ -374,10 +463,10 @@ def test_view_dataset_overview_holds_one_point_per_executed_tuple(tiny, catalog_
             assert len(points) == len(causes), entity  # one point per executed tuple
             assert static(entity, "episode_id") == sorted(causes)
             assert static(entity, "cause") == [causes[i] for i in sorted(causes)]
-            for j, i in enumerate(sorted(causes)):  # the stored world point, through its part, onto the object
-                r = ds.read(i)
+            for j, i in enumerate(sorted(causes)):  # the stored world point, through its part at its scan,
+                r = ds.read(i)                      # onto the object
                 part = int(r.contact_part[arm])
-                pose = r.initial_part_poses[part]
+                pose = r.scan_part_poses[r.contact_scan[arm], part]
                 local = Rotation.from_quat(pose[3:], scalar_first=True).inv().apply(
                     r.contact_points[arm, finger - 1].astype(np.float64) - pose[:3])
                 np.testing.assert_allclose(points[j], canon[part, :3, :3] @ local + canon[part, :3, 3], atol=1e-6)
@@ -453,5 +542,6 @@ def test_view_replays_a_run_the_evaluator_wrote(tiny, catalog_assets, tmp_path):
     assert res["stored_cause"] == stored["outcome"]["cause"]
     assert res["replayed_cause"] == res["stored_cause"] and res["cause_matches"] is True
     assert res["scan_reproduced"] is True  # scan settings recovered from the evaluation's manifest
+    assert len(res["scans"]) == stored["scans"]  # every scan the run took, re-taken in the replay
     _verify(rrd)
     assert EXPECTED | {"/world/probability/finger1", "/world/probability/finger2"} <= _entities(rrd)

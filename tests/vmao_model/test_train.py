@@ -2,7 +2,9 @@
 
 The dataset is built here: 6 successful scenes plus one failed episode, 256 points each: a grey
 table with two boxes (part 0 red, part 1 blue); arm k grasps box k at the centres of its -x and
-+x faces, which lie on the scan.
++x faces, which lie on the scan. Sequential order, so two scans per episode: in the second (the
+scene arm 1 meets) box 0 is lifted by ``LIFT`` and box 1 by half of it, and arm 1's contacts are
+located there.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from vmao_model.data import ContactData, batch_indices, split_scenes, successful
 from vmao_model.train import TrainConfig, TrainError, load_model, sample_contacts, train
 
 N, N_BOX = 256, 48
+LIFT = 0.1  # m, box 0 in the second scan (box 1: half of it)
 HALF = np.array([0.04, 0.06, 0.04])
 COLOURS = np.array([[200, 30, 30], [30, 60, 200]], np.uint8)
 SCENES, FAILED = 6, 6  # episodes 0..5 succeed, episode 6 fails
@@ -53,10 +56,18 @@ def make_record(eid: int, success: bool = True) -> EpisodeRecord:
         part.append(np.full(N_BOX, p))
         fingers.append(c + np.array([[-1, 0, 0], [1, 0, 0]]) * HALF)
     pose = np.tile([0.0, 0, 0, 1, 0, 0, 0], (2, 1))
+    xyz0, part = np.concatenate(pts).astype(np.float32), np.concatenate(part).astype(np.int16)
+    lift = np.where(part == 0, LIFT, np.where(part == 1, LIFT / 2, 0.0)).astype(np.float32)
+    xyz1 = xyz0 + np.c_[np.zeros((N, 2), np.float32), lift]
+    fingers[1] = fingers[1] + [0.0, 0.0, LIFT / 2]  # arm 1's contacts where it met box 1 (scan 1)
+    lifted = pose.copy()
+    lifted[:, 2] += [LIFT, LIFT / 2]
     return EpisodeRecord(
-        episode_id=eid, seed=eid, scan_xyz=np.concatenate(pts).astype(np.float32), scan_rgb=np.concatenate(rgb),
-        scan_part=np.concatenate(part).astype(np.int16), contact_points=np.array(fingers, np.float32),
-        contact_index=np.array(index, np.int32), contact_part=np.arange(2, dtype=np.int16), success=success,
+        episode_id=eid, seed=eid, scan_xyz=np.stack([xyz0, xyz1]), scan_rgb=np.stack([np.concatenate(rgb)] * 2),
+        scan_part=np.stack([part, part]), contact_points=np.array(fingers, np.float32),
+        contact_index=np.array(index, np.int32), contact_part=np.arange(2, dtype=np.int16),
+        contact_scan=np.array([0, 1], np.int16), scan_part_poses=np.stack([pose, lifted]), scans_taken=2,
+        success=success,
         cause="success" if success else "slipped", initial_part_poses=pose, goal_part_poses=pose,
         final_part_poses=pose, initial_joints=np.zeros(1), goal_joints=np.zeros(1), final_joints=np.zeros(1),
         part_errors=np.zeros((2, 2)))
@@ -105,9 +116,13 @@ def test_samples_are_successful_episode_arms_with_labels(dataset):
     assert b.xyz.shape == (3, N, 3) and b.rgb.shape == (3, N, 3) and b.labels.shape == (3, N, 2)
     assert b.rgb.dtype == torch.float32 and 0 <= b.rgb.min() and b.rgb.max() <= 1
     rec = make_record(0)
+    assert list(s.scan[:2]) == [0, 1]  # arm 1 of a sequential episode trains on the second scan
     for row, arm in ((0, 0), (1, 1)):
         peak = b.labels[row].argmax(dim=0).numpy()  # per finger, the contact point on the scan is the peak
         assert (peak == rec.contact_index[arm]).all() and torch.allclose(b.labels[row].max(0).values, torch.ones(2))
+        assert torch.equal(b.xyz[row], torch.from_numpy(rec.scan_xyz[arm]))  # the scan its grasp saw
+    moved = rec.scan_part[0] >= 0  # the scans differ exactly where the boxes moved
+    assert (np.abs(rec.scan_xyz[1] - rec.scan_xyz[0]).max(axis=1) > 0).tolist() == moved.tolist()
     wider = ContactData(ds, s, sigma=0.05).batch([0]).labels
     assert wider.sum() > b.labels[0].sum()  # sigma is honoured
 
@@ -195,10 +210,11 @@ def test_geometry_cache_changes_nothing_but_speed_and_is_keyed_to_its_snapshot(d
     assert states_equal(load_checkpoint(cached.last).payload["model_state"],
                         load_checkpoint(in_step.last).payload["model_state"])
     entries = sorted(p.name for p in (tmp_path / "cached" / "geometry").glob("*.npz"))
-    assert entries == [f"episode{i:08d}_scan0.npz" for i in range(SCENES)]  # train and validation scenes, once
+    # train and validation scenes, once per scan: arm 0 trains on scan 0, arm 1 on scan 1
+    assert entries == [f"episode{i:08d}_scan{g}.npz" for i in range(SCENES) for g in (0, 1)]
     assert not (tmp_path / "in_step" / "geometry").exists()
     timing = json.loads(cached.metrics.read_text())["timing"]
-    assert timing["geometry_computed"] == SCENES
+    assert timing["geometry_computed"] == 2 * SCENES
     manifest = json.loads(cached.manifest.read_text())
     assert manifest["geometry_cache"]["key"]["snapshot_id"] == cached.dataset["snapshot_id"]
     # resuming reads the cache, computes nothing
@@ -310,14 +326,15 @@ def test_load_model_and_sample_contacts(overfit_run):
     model = load_model(r.out)
     assert isinstance(model, ContactCVAE) and not model.training
     rec = make_record(0)
-    mask = rec.scan_part == 0
-    idx, pts = sample_contacts(r.checkpoint, rec.scan_xyz, rec.scan_rgb, mask, k=5, seed=1)
+    xyz, rgb = rec.scan_xyz[0], rec.scan_rgb[0]
+    mask = rec.scan_part[0] == 0
+    idx, pts = sample_contacts(r.checkpoint, xyz, rgb, mask, k=5, seed=1)
     assert idx.shape == (5, 2) and pts.shape == (5, 2, 3) and mask[idx].all()
-    assert np.array_equal(pts, rec.scan_xyz[idx])
-    again, _ = sample_contacts(model, rec.scan_xyz, rec.scan_rgb, mask, k=5, seed=1)
+    assert np.array_equal(pts, xyz[idx])
+    again, _ = sample_contacts(model, xyz, rgb, mask, k=5, seed=1)
     assert np.array_equal(idx, again)  # same seed, same tuples; a model or a checkpoint path alike
     with pytest.raises(ValueError, match="affordance_mask is empty"):
-        sample_contacts(model, rec.scan_xyz, rec.scan_rgb, np.zeros(N, bool), k=1, seed=0)
+        sample_contacts(model, xyz, rgb, np.zeros(N, bool), k=1, seed=0)
 
 
 def test_cli_train_json(dataset, tmp_path, tiny_config):

@@ -6,9 +6,11 @@ import dataclasses
 
 import numpy as np
 
+from vmao_data.orders import ORDERS  # noqa: F401  (re-exported: the control stack's orders)
+
 CAUSES = ("success", "ik_failed", "no_path", "grasp_missed", "slipped", "arms_collided", "goal_not_reached",
-          "diverged", "timeout")
-ORDERS = ("sequential", "parallel", "sequential-parallel")
+          "diverged", "timeout", "perception_failed")
+# perception_failed: a scan taken mid-episode (before a later group, evaluation) gave no pose estimate
 
 
 @dataclasses.dataclass(frozen=True)

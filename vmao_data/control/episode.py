@@ -30,6 +30,7 @@ from vmao_data.control.grasping import execute_grasps
 from vmao_data.control.linalg import angle_between, norm, segment_distance
 from vmao_data.control.moving import hangs_free, lower_held, move_to_goal, raise_held
 from vmao_data.control.sim import EpisodeSim
+from vmao_data.orders import grasp_groups
 
 ENOUGH_ROOM = 0.05  # m between hand footprints beyond which more room is no better
 OFF_CENTRE_SLACK = 0.05  # m: demo tuples this much further from the centre of mass are as good
@@ -47,17 +48,6 @@ def object_com(scene, d) -> np.ndarray:
 
 __all__ = ["CAUSES", "ORDERS", "EpisodeConfig", "Outcome", "grasp_groups", "run_episode", "assign_arms",
            "demo_contacts"]
-
-
-def grasp_groups(order: str, n_parts: int) -> list[list[int]]:
-    """Groups of *part* indices grasped together, in order (part 0 is the root)."""
-    if order == "sequential":
-        return [[k] for k in range(n_parts)]
-    if order == "parallel":
-        return [list(range(n_parts))]
-    if order == "sequential-parallel":
-        return [[0], list(range(1, n_parts))]
-    raise ValueError(f"unknown grasp order {order!r}; one of {', '.join(ORDERS)}")
 
 
 def goal_errors(sim: EpisodeSim) -> tuple[np.ndarray, np.ndarray]:
@@ -78,10 +68,16 @@ def within_tolerance(sim: EpisodeSim, pe: np.ndarray, je: np.ndarray) -> bool:
                 and (je <= jtol).all())
 
 
-def run_episode(scene, contacts: list[ContactTuple], cfg: EpisodeConfig, observer=None) -> Outcome:
+def run_episode(scene, contacts: list[ContactTuple], cfg: EpisodeConfig, observer=None,
+                before_group=None) -> Outcome:
     """Run one manipulation episode; ``contacts[k]`` is arm k's grasp. Never raises for a failed
     manipulation: the failure and its cause are in the returned :class:`Outcome`. ``observer``:
-    an object with ``on_period(sim)`` and ``on_event(time, phase, detail)`` (see ``sim``)."""
+    an object with ``on_period(sim)`` and ``on_event(time, phase, detail)`` (see ``sim``).
+
+    ``before_group(sim, i, group)``: called before each later group ``i >= 1`` plans, with the
+    earlier groups' parts lifted (paper 3.2: the i-th grasp is chosen on the scene it meets). It
+    may scan ``sim.d`` (reading, not changing it) and return ``{arm: ContactTuple}`` to replace the
+    contacts of arms of ``group`` (each arm keeps its part), or None."""
     if len(contacts) != len(scene.arms):
         raise ValueError(f"{len(contacts)} contact tuples for {len(scene.arms)} arms")
     parts = sorted(c.part for c in contacts)
@@ -96,6 +92,8 @@ def run_episode(scene, contacts: list[ContactTuple], cfg: EpisodeConfig, observe
         sim.run_for(cfg.settle_seconds)
         for i, group in enumerate(groups):
             later = [k for g in groups[i + 1:] for k in g]
+            if i > 0 and before_group is not None:
+                contacts = _replaced(contacts, group, before_group(sim, i, list(group)))
             grasp_with_repositioning(sim, group, contacts, later)
             move_to_goal(sim, lift_only=bool(later))
         for _ in range(cfg.corrections):
@@ -120,6 +118,18 @@ def run_episode(scene, contacts: list[ContactTuple], cfg: EpisodeConfig, observe
         sim_seconds=float(sim.d.time), plan_seconds=sim.plan_seconds, wall_seconds=time.perf_counter() - t0,
         tolerances={"pos_m": cfg.pos_tol, "rot_deg": cfg.rot_tol_deg, "joint_deg": cfg.joint_tol_deg},
         trajectory=sim.trajectory, events=sim.events, failure_contacts=failure_contacts)
+
+
+def _replaced(contacts: list[ContactTuple], group: list[int], new: dict | None) -> list[ContactTuple]:
+    """``contacts`` with the group's arms' tuples replaced by ``new`` (same parts only)."""
+    out = list(contacts)
+    for k, c in (new or {}).items():
+        if k not in group:
+            raise ValueError(f"before_group returned a contact for arm {k}, not in the group {group}")
+        if c.part != contacts[k].part:
+            raise ValueError(f"before_group gave arm {k} part {c.part}; it grasps part {contacts[k].part}")
+        out[k] = c
+    return out
 
 
 def grasp_with_repositioning(sim: EpisodeSim, group: list[int], contacts: list[ContactTuple],

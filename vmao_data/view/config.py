@@ -50,12 +50,13 @@ class ViewResult:
     cause_matches: bool | None  # None without a replay
     contacts: list[dict]  # the replayed tuples, arm order: {part, finger1, finger2}, part frame (run-file format)
     contacts_snapped: int  # contact points snapped back onto seed demo / canonical cloud points (dataset)
-    scan_reproduced: bool | None  # the rebuilt scene's scan equals the stored scan bit for bit
+    scan_reproduced: bool | None  # every stored scan is re-taken bit for bit (None: none stored)
     probability: dict | None  # which maps were logged
     entities: list[str]
     notes: list[str]
     seconds: dict = dataclasses.field(default_factory=dict)  # wall time: replay, logging (recorder + write)
     contacts_world: list | None = None  # the same tuples at the initial state, world frame: [A][2][3]
+    scans: list[dict] | None = None  # per logged scan g: group, sim_time (None: unknown), points, stored, reproduced
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)

@@ -17,12 +17,23 @@ Entities as in :mod:`vmao_data.audit`, world frame, timeline ``sim_time`` (secon
   ``world/table`` — under its pose, ``hz`` samples per simulated second (default 10) and the
   state the episode ended in; ``world/arm{k}/grip`` and ``path`` (grip site), ``world/arm{k}/base``;
 - ``world/object/PART/points`` (canonical cloud), ``world/goal/PART`` (the goal ghost),
-  ``world/contacts/arm{k}`` (finger 1 red, finger 2 blue), ``world/scan`` (the stored scan),
-  ``world/probability/...`` (a stored map, and/or, with ``--checkpoint``, the model's map decoded
-  on the stored scan — the CVAE at ``z = 0``, the prior mean; Top-1 as is — plus ``samples``
-  contact tuples from ``sample_contacts`` inside the affordance region; when both exist the
-  model's goes under ``world/probability/checkpoint``), ``world/cameras/scanK`` (each scan camera
-  at the initial state: Pinhole, RGB image, depth image);
+  ``world/cameras/scanK`` (each scan camera at the initial state: Pinhole, RGB image, depth image);
+- the scans, one per grasp group reached (scan g is taken right before group g plans, the earlier
+  groups' parts lifted): scan g is logged on the one entity ``world/scan`` at the time group g
+  starts, so scrubbing ``sim_time`` shows the scan the current group met; every scan is also on
+  the sequence timeline ``scan`` (= g), the only one it is on when the start time is unknown (no
+  replay, or a stored scan the replay did not reach). Logged: the stored scans (a dataset's
+  ``scan_xyz[:scans_taken]``, an evaluation's npz), then the viewer's own past them (all of them
+  when none is stored; past the first for a version-1 dataset or a one-scan evaluation file). The
+  replay scans the simulated state again before each later group (``run_episode(...,
+  before_group=...)``, the first scan's settings); ``scan_reproduced`` says whether every stored
+  scan was re-taken bit for bit (``scans`` in the result: each scan's time, origin and check).
+  With each scan g, at the same times: ``world/contacts/arm{k}`` (finger 1 red, finger 2 blue) for
+  the arms whose contacts index scan g (``contact_scan``), at the parts' poses of that scan;
+  ``world/probability/...`` (a stored map, and/or, with ``--checkpoint``, the model's map decoded on
+  scan g — the CVAE at ``z = 0``, the prior mean; Top-1 as is — plus ``samples`` contact tuples from
+  ``sample_contacts`` inside its affordance region; when both exist the model's goes under
+  ``world/probability/checkpoint``);
 - ``video/{front,top}``: offscreen frames, ``video_fps`` per simulated second (:mod:`.video`);
 - ``plots/opening/arm{k}`` (mm between the finger pads), ``plots/grip_force/arm{k}/finger{1,2}``
   (N, normal force on the object), ``plots/slip/arm{k}`` (mm, the runner's slip measure while the
@@ -47,6 +58,7 @@ on error); without it, spawn the Rerun viewer (the default).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import os
 import time
 from pathlib import Path
@@ -54,50 +66,59 @@ from pathlib import Path
 import numpy as np
 
 from vmao_data.view.config import ViewConfig, ViewError, ViewResult
-from vmao_data.view.sources import Episode, episode_config, from_dataset, from_evaluation, replay_contacts
+from vmao_data.view.sources import (Episode, StoredScan, episode_config, from_dataset, from_evaluation,
+                                    replay_contacts)
 
 APPLICATION = "vmao-view"
+SCAN_TIMELINE = "scan"  # sequence: scan g, taken before grasp group g planned
 
 
 # ---------------------------------------------------------------- the model's map
 
 
-def _model_map(cfg: ViewConfig, xyz: np.ndarray, rgb: np.ndarray, mask: np.ndarray, ep: Episode):
-    """(probability [N, 2], sampled tuples [K, 2, 3] or None, info dict)."""
-    import torch
-
-    from vmao_model.checkpoint import load_checkpoint, sample_contacts
+def _load_model(cfg: ViewConfig, ep: Episode):
+    """(the checkpoint's model, info dict)."""
+    from vmao_model.checkpoint import load_checkpoint
     from vmao_model.cvae import ContactCVAE
-    from vmao_model.data import rgb_to_float
 
     ckpt = load_checkpoint(cfg.checkpoint)
     model = ckpt.model(cfg.device)
     info = {"checkpoint": str(ckpt.path), "model": ckpt.model_kind, "step": ckpt.step,
-            "trained_on": ckpt.snapshot_id}
+            "trained_on": ckpt.snapshot_id,
+            "map": "cvae decoded at z = 0 (prior mean)" if isinstance(model, ContactCVAE) else "top1"}
     if ep.snapshot_id is not None and ep.snapshot_id != ckpt.snapshot_id:
         ep.notes.append(f"checkpoint was trained on snapshot {ckpt.snapshot_id}, the episode is from "
                         f"{ep.snapshot_id}")
+    return model, info
+
+
+def _model_map(cfg: ViewConfig, model, xyz: np.ndarray, rgb: np.ndarray, mask: np.ndarray, ep: Episode, g: int):
+    """The model on scan ``g`` (``xyz [N, 3]``, ``rgb [N, 3]``, affordance ``mask [N]``):
+    (probability [N, 2], sampled tuples [K, 2, 3] or None)."""
+    import torch
+
+    from vmao_model.checkpoint import sample_contacts
+    from vmao_model.cvae import ContactCVAE
+    from vmao_model.data import rgb_to_float
+
     x = torch.from_numpy(np.ascontiguousarray(xyz, np.float32))[None].to(cfg.device)
     c = rgb_to_float(rgb)[None].to(cfg.device)
     try:
         with torch.no_grad():
             if isinstance(model, ContactCVAE):
                 logits = model(x, c, z=torch.zeros(1, model.latent_dim, device=x.device)).logits[0]
-                info["map"] = "cvae decoded at z = 0 (prior mean)"
             else:
                 logits = model(x, c).logits[0]
-                info["map"] = "top1"
     except ValueError as e:
-        raise ViewError(f"checkpoint {ckpt.path} cannot run on this scan: {e}") from None
+        raise ViewError(f"checkpoint {cfg.checkpoint} cannot run on scan {g}: {e}") from None
     probs = torch.sigmoid(logits).cpu().numpy()
     samples = None
     if cfg.samples > 0:
         try:
             _, samples = sample_contacts(model, xyz, rgb, mask, cfg.samples, seed=0)
-            info["samples"] = int(len(samples))
         except ValueError as e:
-            ep.notes.append(f"no contact samples: {e}")
-    return probs, samples, info
+            ep.notes.append(f"no contact samples on scan {g}: {e}")
+    return probs, samples
 
 
 # ---------------------------------------------------------------- recordings
@@ -228,9 +249,10 @@ def _view(cfg: ViewConfig, ep: Episode, recording_id: str | None, name: str | No
           prefix: str = "") -> ViewResult:
     from vmao_data import audit
     from vmao_data.assets import load_asset
-    from vmao_data.control import run_episode
+    from vmao_data.control import ContactTuple, run_episode
     from vmao_data.manifest import sha256_file
-    from vmao_data.scan import CanonicalCloud, ScanConfig, _nearest_affordance, scan_scene
+    from vmao_data.rendering import RGBDRenderer
+    from vmao_data.scan import ScanConfig, scan_scene
     from vmao_data.scene import SceneConfig, build_scene
     from vmao_data.view.bodies import scene_bodies
     from vmao_data.view.recorder import EpisodeRecorder
@@ -243,6 +265,14 @@ def _view(cfg: ViewConfig, ep: Episode, recording_id: str | None, name: str | No
         raise ViewError(f"asset {ep.asset!r} has {len(scene.part_names)} parts for {len(scene.arms)} arms")
     cloud = dict(np.load(Path(info["dir"]) / info["points"]))
     contacts, snapped = replay_contacts(ep, scene, cloud)
+    # An evaluation run's later groups drew their tuples on their own scans; until then the planner
+    # saw the ones anticipated on the first scan. Start from those and swap the drawn ones in.
+    drawn = {}
+    if ep.contacts_anticipated is not None:
+        for k, a in enumerate(ep.contacts_anticipated):
+            if a is not None:
+                drawn[k] = contacts[k]
+                contacts[k] = ContactTuple(contacts[k].part, *a)
     episode_cfg = episode_config(ep)
     if ep.source == "dataset":
         if ep.asset_manifest and ep.asset_manifest != sha256_file(Path(info["dir"]) / "manifest.json"):
@@ -251,45 +281,48 @@ def _view(cfg: ViewConfig, ep: Episode, recording_id: str | None, name: str | No
         if dev > 1e-6:
             ep.notes.append(f"rebuilt initial part poses differ from the stored ones by up to {dev:.2e}")
 
-    # scan (and camera images) at the initial state
+    # scans: the initial state's (and camera images), then, in the replay, one before each later group
     try:
         sc = ScanConfig(**{**ep.scan_settings, "keep_images": cfg.cameras})
     except TypeError as e:
         raise ViewError(f"scan settings: {e}") from None
-    scan = scan_scene(scene, sc)
-    if ep.scan_xyz is None:
-        ep.scan_xyz, ep.scan_rgb, ep.scan_part = scan.xyz, scan.rgb, scan.part
-        scan_reproduced = None
-        ep.notes.append("no stored scan: logged the rebuilt scene's scan")
-    else:
-        scan_reproduced = bool(ep.scan_xyz.shape == scan.xyz.shape and np.array_equal(ep.scan_xyz, scan.xyz)
-                               and np.array_equal(ep.scan_rgb, scan.rgb))
     initial = scene.initial.part_poses if ep.initial_poses is None else ep.initial_poses
     goal = scene.goal.part_poses if ep.goal_poses is None else ep.goal_poses
+    seconds = {"later_scans": 0.0}
+    with contextlib.closing(RGBDRenderer(scene.model, sc.width, sc.height)) as renderer:
+        rebuilt, times = [scan_scene(scene, sc, renderer=renderer)], [0.0]  # [G'] scans, sim_time of each
 
-    # replay, with the recorder watching
-    seconds = {}
-    t0, cpu0 = time.perf_counter(), time.process_time()  # process time: every thread (the video's too)
-    bodies = scene_bodies(scene, cfg.mesh_voxel)
-    video = None
-    if cfg.replay and cfg.video_fps > 0 and cfg.video_views:
-        video = VideoThread(scene, tuple(cfg.video_views), *cfg.video_size)
-    recorder = EpisodeRecorder(scene, bodies, cfg.hz, video, cfg.video_fps)
-    seconds["recorder_setup"] = time.perf_counter() - t0
-    replayed, outcome = None, None
-    try:
-        if cfg.replay:
-            outcome = run_episode(scene, contacts, episode_cfg, observer=recorder)
-    finally:
-        t0 = time.perf_counter()
+        def before_group(sim, g, group):
+            """Scan the scene group ``g`` meets (the earlier groups' parts lifted); contacts stay."""
+            t = time.perf_counter()
+            times.append(float(sim.d.time))
+            rebuilt.append(scan_scene(scene, sc, data=sim.d, renderer=renderer))
+            seconds["later_scans"] += time.perf_counter() - t
+            return {k: drawn[k] for k in group if k in drawn} or None
+
+        # replay, with the recorder watching
+        t0, cpu0 = time.perf_counter(), time.process_time()  # process time: every thread (the video's too)
+        bodies = scene_bodies(scene, cfg.mesh_voxel)
+        video = None
+        if cfg.replay and cfg.video_fps > 0 and cfg.video_views:
+            video = VideoThread(scene, tuple(cfg.video_views), *cfg.video_size)
+        recorder = EpisodeRecorder(scene, bodies, cfg.hz, video, cfg.video_fps)
+        seconds["recorder_setup"] = time.perf_counter() - t0
+        replayed, outcome = None, None
         try:
-            recorder.finish_video()
-        except RuntimeError as e:
-            raise ViewError(f"cannot render the episode's video (--video-fps 0 records without it): {e}") from None
-        seconds["video_wait"] = time.perf_counter() - t0
+            if cfg.replay:
+                outcome = run_episode(scene, contacts, episode_cfg, observer=recorder, before_group=before_group)
+            contacts = [drawn.get(k, c) for k, c in enumerate(contacts)]  # as executed, for what is logged
+        finally:
+            t0 = time.perf_counter()
+            try:
+                recorder.finish_video()
+            except RuntimeError as e:
+                raise ViewError(f"cannot render the episode's video (--video-fps 0 records without it): {e}") from None
+            seconds["video_wait"] = time.perf_counter() - t0
     seconds["recorder_hooks"] = recorder.seconds
     if outcome is not None:
-        seconds["episode"] = outcome.wall_seconds - recorder.seconds
+        seconds["episode"] = outcome.wall_seconds - recorder.seconds - seconds["later_scans"]
         replayed = {"success": outcome.success, "cause": outcome.cause, "detail": outcome.detail,
                     "sim_seconds": round(float(outcome.sim_seconds), 4), "sim_steps": int(outcome.sim_steps),
                     "samples": len(recorder.samples), "video_frames": len(recorder.frames),
@@ -305,20 +338,8 @@ def _view(cfg: ViewConfig, ep: Episode, recording_id: str | None, name: str | No
     if matches is False:
         ep.notes.append(f"REPLAY DIFFERS: stored cause {ep.stored['cause']!r}, replayed {outcome.cause!r}")
 
-    # affordance of the logged scan's points (the model's samples stay inside it): the rebuilt scan's
-    # when it is the same scan, else that of the nearest canonical point of each point's part
-    mask = np.zeros(len(ep.scan_xyz), bool)
-    if ep.scan_affordance is not None:
-        mask = ep.scan_affordance
-    elif scan_reproduced is not False:
-        mask = scan.affordance
-    elif ep.scan_part is not None:
-        mask = _nearest_affordance(ep.scan_xyz, np.asarray(ep.scan_part), initial, CanonicalCloud.load(info))
-    else:
-        ep.notes.append("the logged scan is not the rebuilt scene's and has no part labels: no affordance region")
-    model_map = None
-    if cfg.checkpoint is not None:
-        model_map = _model_map(cfg, ep.scan_xyz, ep.scan_rgb, mask, ep)
+    scans, scan_info, scan_reproduced = _logged_scans(ep, rebuilt, times, cfg.replay, info)
+    model = None if cfg.checkpoint is None else _load_model(cfg, ep)
 
     # record
     t0 = time.perf_counter()
@@ -329,26 +350,15 @@ def _view(cfg: ViewConfig, ep: Episode, recording_id: str | None, name: str | No
         audit.log_world(rec)
         audit.log_arm_bases(rec, np.array([a.base_pos for a in scene.arms]))
         audit.log_object(rec, info, cloud, goal)
-        audit.log_cloud(rec, "world/scan", ep.scan_xyz, ep.scan_rgb)
-        audit.log_contacts(rec, [c.world(initial[c.part]) for c in contacts])
-        prob_info = {}
-        if ep.probability is not None:
-            audit.log_probability(rec, ep.scan_xyz, ep.probability, "world/probability")
-            prob_info["stored"] = {"entity": "world/probability", "file": ep.info.get("probability")}
-        if model_map is not None:
-            probs, samples, minfo = model_map
-            base = "world/probability/checkpoint" if ep.probability is not None else "world/probability"
-            audit.log_probability(rec, ep.scan_xyz, probs, base)
-            if samples is not None:
-                audit.log_contact_samples(rec, f"{base}/samples", samples)
-            prob_info["checkpoint"] = {"entity": base, **minfo}
+        prob_info = _log_scans(rec, cfg, ep, scans, [d["sim_time"] for d in scan_info], contacts, initial, model)
         if cfg.cameras:
-            audit.log_cameras(rec, scan.camera_names, scan.K, scan.world_to_cam, scan.image_size, scan.frames)
+            first = rebuilt[0]
+            audit.log_cameras(rec, first.camera_names, first.K, first.world_to_cam, first.image_size, first.frames)
         recorder.log(rec, bodies, outcome)
         if outcome is None and ep.final_poses is not None:  # not replayed: the stored end state
             audit.log_trajectory(rec, list(scene.part_names), [(ep.sim_seconds, ep.final_poses,
                                                                 np.zeros((0, 4, 4)))])
-        audit.log_outcome(rec, _outcome_text(ep, replayed, matches, snapped, scan_reproduced))
+        audit.log_outcome(rec, _outcome_text(ep, replayed, matches, snapped, scan_reproduced, scan_info))
     seconds["write"] = time.perf_counter() - t0
     seconds["cpu_replay_and_record"] = time.process_time() - cpu0
     return ViewResult(rrd=str(cfg.save) if cfg.save is not None and into is None else None, source=ep.source,
@@ -358,13 +368,115 @@ def _view(cfg: ViewConfig, ep: Episode, recording_id: str | None, name: str | No
                                  "finger2": [float(v) for v in c.finger2]} for c in contacts],
                       contacts_snapped=snapped,
                       contacts_world=[[[float(v) for v in f] for f in c.world(initial[c.part])] for c in contacts],
-                      scan_reproduced=scan_reproduced, probability=prob_info or None,
+                      scan_reproduced=scan_reproduced, scans=scan_info, probability=prob_info or None,
                       entities=sorted(rec.entities), notes=ep.notes,
                       seconds={k: round(v, 4) for k, v in seconds.items()})
 
 
+# ---------------------------------------------------------------- scans
+
+
+def _logged_scans(ep: Episode, rebuilt: list, times: list[float], replayed: bool, info: dict):
+    """The scans to log, one per group reached: the stored ones, then this viewer's (``rebuilt``,
+    taken at ``times``) past them (all of them when none is stored; past one for a version-1 dataset
+    or a one-scan evaluation file), each with its affordance mask and part poses filled in where
+    known. Also, per scan, ``{group, sim_time, points, stored, reproduced}``, and whether the stored
+    scans are reproduced (each one the viewer took again is equal, and a replay missed none; None:
+    none stored)."""
+    from vmao_data.scan import CanonicalCloud, _nearest_affordance
+
+    stored = ep.scans
+    same = [bool(s.xyz.shape == r.xyz.shape and np.array_equal(s.xyz, r.xyz) and np.array_equal(s.rgb, r.rgb))
+            for s, r in zip(stored, rebuilt)]
+    reproduced = None if not stored else all(same) and not (replayed and len(rebuilt) < len(stored))
+    if not stored:
+        ep.notes.append("no stored scan: logged the rebuilt scene's scans")
+    elif replayed and len(rebuilt) != len(stored):
+        ep.notes.append(f"the replay took {len(rebuilt)} scan(s), the episode stored {len(stored)}")
+    out, table = [], []
+    for g, s in enumerate(stored + [StoredScan(r.xyz, r.rgb, r.part, r.affordance) for r in rebuilt[len(stored):]]):
+        r = rebuilt[g] if g < len(rebuilt) else None
+        poses = s.part_poses if s.part_poses is not None or r is None else r.part_poses
+        # the affordance (the model's samples stay inside it): stored, else the rebuilt scan's when it is
+        # the same scan, else that of the nearest canonical point of each point's part
+        aff = s.affordance
+        if aff is None and g < len(same) and same[g]:
+            aff = r.affordance
+        elif aff is None and s.part is not None and poses is not None:
+            aff = _nearest_affordance(s.xyz, np.asarray(s.part), poses, CanonicalCloud.load(info))
+        elif aff is None:
+            aff = np.zeros(len(s.xyz), bool)
+            ep.notes.append(f"scan {g} is not the rebuilt scene's and has no part labels or poses: no affordance")
+        out.append(dataclasses.replace(s, affordance=aff, part_poses=poses))
+        table.append({"group": g, "sim_time": times[g] if g < len(times) else None, "points": int(len(s.xyz)),
+                      "stored": g < len(stored), "reproduced": same[g] if g < len(same) else None})
+    return out, table, reproduced
+
+
+class _Timed:
+    """``rec`` logging what :mod:`vmao_data.audit` logs as static at the stream's current time instead."""
+
+    def __init__(self, rec):
+        self._rec = rec
+
+    def log(self, entity: str, *args, static: bool = False, **kwargs):
+        return self._rec.log(entity, *args, **kwargs)
+
+
+def _log_scans(rec, cfg: ViewConfig, ep: Episode, scans: list, times: list, contacts: list, initial: np.ndarray,
+               model) -> dict:
+    """Scan g on ``world/scan`` at timeline ``scan`` = g and, when known, ``sim_time`` = the start
+    of group g; on it the stored and the model's maps and the contacts of the arms that chose on it
+    (``contact_scan``; default: their group's). Returns what maps were logged."""
+    import rerun as rr
+
+    from vmao_data import audit
+    from vmao_data.orders import group_of_part
+
+    if ep.contact_scan is not None:
+        scan_of_arm = np.asarray(ep.contact_scan, int)
+    else:
+        group = group_of_part(ep.episode_overrides.get("order", ep.order), len(initial))
+        scan_of_arm = np.array([group[c.part] for c in contacts])
+    scan_of_arm = np.minimum(scan_of_arm, len(scans) - 1)  # an episode that ended early: its last scan
+    stored = any(s.probability is not None for s in scans)
+    base = "world/probability/checkpoint" if stored else "world/probability"
+    info = {}
+    if stored:
+        info["stored"] = {"entity": "world/probability", "file": ep.info.get("probability")}
+    if model is not None:
+        info["checkpoint"] = {"entity": base, **model[1], "samples": []}  # samples: drawn on each scan
+    timed = _Timed(rec)
+    for g, s in enumerate(scans):
+        rec.set_time(SCAN_TIMELINE, sequence=g)
+        if times[g] is None:  # not replayed: when group g started is unknown
+            rec.disable_timeline(audit.TIMELINE)
+        else:
+            rec.set_time(audit.TIMELINE, duration=times[g])
+        audit.log_cloud(timed, "world/scan", s.xyz, s.rgb)
+        poses = initial if s.part_poses is None else s.part_poses
+        for k in np.flatnonzero(scan_of_arm == g):
+            c = contacts[k]
+            rec.log(f"world/contacts/arm{k}", rr.Points3D(np.stack(c.world(poses[c.part])),
+                                                          colors=audit.FINGER_COLORS, radii=0.004))
+        if s.probability is not None:
+            audit.log_probability(timed, s.xyz, s.probability, "world/probability")
+        if model is not None:
+            probs, samples = _model_map(cfg, model[0], s.xyz, s.rgb, s.affordance, ep, g)
+            audit.log_probability(timed, s.xyz, probs, base)
+            if samples is not None:
+                audit.log_contact_samples(timed, f"{base}/samples", samples)
+            info["checkpoint"]["samples"].append(0 if samples is None else int(len(samples)))
+    rec.disable_timeline(SCAN_TIMELINE)
+    rec.disable_timeline(audit.TIMELINE)
+    return info
+
+
+# ---------------------------------------------------------------- outcome
+
+
 def _outcome_text(ep: Episode, replayed: dict | None, matches: bool | None, snapped: int,
-                  scan_reproduced: bool | None) -> str:
+                  scan_reproduced: bool | None, scans: list[dict]) -> str:
     i = ep.info
     where = (f"episode {i['episode_id']} of `{i['dataset']}@{i['ref']}`" if ep.source == "dataset"
              else f"run {i['run']} of evaluation `{i['evaluation']}`")
@@ -385,7 +497,10 @@ def _outcome_text(ep: Episode, replayed: dict | None, matches: bool | None, snap
         lines += ["", "| part | position error (m) | rotation error (deg) |", "|---|---|---|"]
         lines += [f"| {e['part']} | {e['position_m']} | {e['rotation_deg']} |" for e in replayed["part_errors"]]
     if ep.source == "dataset":
-        lines += ["", f"contact points snapped to canonical points: {snapped}; scan reproduced: {scan_reproduced}"]
+        lines += ["", f"contact points snapped to canonical points: {snapped}; scans reproduced: {scan_reproduced}"]
+    lines += ["", "| scan (group) | taken at sim_time (s) | points | stored | reproduced |", "|---|---|---|---|---|"]
+    lines += [f"| {d['group']} | {'unknown' if d['sim_time'] is None else format(d['sim_time'], '.3f')} | "
+              f"{d['points']} | {d['stored']} | {d['reproduced']} |" for d in scans]
     if ep.notes:
         lines += ["", *[f"- {n}" for n in ep.notes]]
     return "\n".join(lines)

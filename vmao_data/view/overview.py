@@ -5,8 +5,9 @@
 - ``overview/object``: the object's canonical cloud, every part at its home joint values
   (``asset.json`` joints' ``home``), in the object frame;
 - ``overview/contacts/arm{k}/finger{1,2}``: one point per executed contact tuple (episode) each —
-  the stored world contact points taken into their part's frame through the stored initial part
-  poses, then onto the canonical cloud — coloured by outcome (``CAUSE_COLORS``: success green, each
+  the stored world contact points taken into their part's frame through the part's stored pose at
+  the scan the arm's contacts index (``contact_scan``, ``scan_part_poses``), then onto the
+  canonical cloud — coloured by outcome (``CAUSE_COLORS``: success green, each
   failure cause its own colour, listed in the summary), with the episode id, cause and perturbation
   distance as values (hovering shows them); ``overview/contacts/arm{k}/pairs`` a line per tuple;
 - ``overview/causes``: the cause histogram (a bar per cause, in the dataset's cause order) and
@@ -45,7 +46,8 @@ from vmao_data.view.sources import from_dataset
 
 CAUSE_COLORS = {"success": (40, 190, 70), "ik_failed": (150, 150, 150), "no_path": (140, 80, 200),
                 "grasp_missed": (250, 150, 30), "slipped": (240, 220, 40), "arms_collided": (230, 30, 30),
-                "goal_not_reached": (50, 120, 230), "diverged": (230, 60, 200), "timeout": (120, 80, 40)}
+                "goal_not_reached": (50, 120, 230), "diverged": (230, 60, 200), "timeout": (120, 80, 40),
+                "perception_failed": (90, 200, 200)}
 BIN_MM = 5.0  # width of the perturbation-distance bins
 
 
@@ -76,12 +78,13 @@ def canonical_part_poses(info: dict) -> np.ndarray:
 
 def part_frame_contacts(block: dict) -> np.ndarray:
     """[E, A, 2, 3] the stored world contact points ``contact_points [E, A, 2, 3]`` in their part's frame,
-    through the stored initial part poses ``initial_part_poses [E, P, 7]`` (xyz + quaternion wxyz)."""
+    through the part's pose at the arm's scan: ``scan_part_poses [E, G, P, 7]`` (xyz + quaternion wxyz)
+    at scan ``contact_scan [E, A]``."""
     pts = np.asarray(block["contact_points"], np.float64)
-    poses = np.asarray(block["initial_part_poses"], np.float64)
+    poses = np.asarray(block["scan_part_poses"], np.float64)
     part = np.asarray(block["contact_part"], int)  # [E, A]
     E, A = part.shape
-    pose = poses[np.arange(E)[:, None], part]  # [E, A, 7]
+    pose = poses[np.arange(E)[:, None], np.asarray(block["contact_scan"], int), part]  # [E, A, 7]
     R = Rotation.from_quat(pose[..., 3:].reshape(-1, 4), scalar_first=True).as_matrix().reshape(E, A, 3, 3)
     rel = pts - pose[..., None, :3]
     return np.einsum("eaji,eafj->eafi", R, rel)  # R^T (p - t)
@@ -124,7 +127,7 @@ def overview(cfg: ViewConfig) -> OverviewResult:
     info = load_asset(Path(cfg.assets_dir or DEFAULT_ASSETS), c.asset)
     causes = _causes(ds)
     block = ds.read_block(0, n, ("episode_id", "success", "cause", "contact_points", "contact_part",
-                                 "initial_part_poses"))
+                                 "contact_scan", "scan_part_poses"))
     ids = np.asarray(block["episode_id"], np.int64)
     code = np.asarray(block["cause"], int)
     part = np.asarray(block["contact_part"], int)

@@ -4,16 +4,17 @@ takes to rebuild, replay and draw it (:class:`Episode`), and its contact tuples 
 Sources
 -------
 Dataset version (``--dataset PATH[@TAG] --episode I``): the record of episode I. The scene is
-``SceneConfig(asset, robot, n_arms=arms, seed=record.seed)`` (the dataset's config); the scan is
-the stored one (``scan_xyz``, ``scan_rgb``); the episode config is the dataset's
-``extra["episode"]`` with ``seed = record.seed`` (as the explorer ran it). Contacts: the stored
-world points at the initial state go back into their part's frame through the stored initial
-part poses, then are snapped back onto the exact values the explorer executed (the stored float32
-world points are ~1e-8 m off them): an arm's pair onto a seed demo pair of its part when both
-fingers lie within ``SNAP_TOLERANCE`` of it (the explorer executes the demos themselves), else
-each finger onto the nearest canonical cloud point within ``SNAP_TOLERANCE`` (a perturbation only
-ever picks canonical points). That makes the replay bit-exact; a point that matches neither is
-used as converted, and a note says so.
+``SceneConfig(asset, robot, n_arms=arms, seed=record.seed)`` (the dataset's config); the scans are
+the stored ones that were taken (``scan_xyz[:scans_taken]``, ``scan_rgb``, ``scan_part``, with
+``scan_part_poses``: scan g was taken before grasp group g planned; a version-1 dataset holds
+one); the episode config is the dataset's ``extra["episode"]`` with ``seed = record.seed`` (as
+the explorer ran it). Contacts: arm a's stored world points (at scan ``contact_scan[a]``) go back
+into their part's frame through the part's stored pose at that scan, then are snapped back onto
+the exact values the explorer executed (the stored float32 world points are ~1e-8 m off them): an
+arm's pair onto a seed demo pair of its part when both fingers lie within ``SNAP_TOLERANCE`` of it
+(the explorer executes the demos themselves), else each finger onto the nearest canonical cloud
+point within ``SNAP_TOLERANCE`` (a perturbation only ever picks canonical points). That makes
+the replay bit-exact; a point that matches neither is used as converted, and a note says so.
 
 Evaluation run (``--evaluation DIR --run I [--cell CELL]``): the run file the evaluator
 (:mod:`vmao_data.evaluate`) writes, ``DIR/episodes/CELL/run_{I:04d}.json`` with CELL =
@@ -26,7 +27,8 @@ Evaluation run (``--evaluation DIR --run I [--cell CELL]``): the run file the ev
       "contacts": [                      # the executed tuple, one entry per arm, IN ARM ORDER,
         {"part": "link_0",               #   part name (or index into asset.json's parts)
          "finger1": [x, y, z],           #   part frame, metres (as execute's contacts file)
-         "finger2": [x, y, z]}, ...],
+         "finger2": [x, y, z],
+         "scan": 0}, ...],               #   optional: the scan it was drawn on (default: its group's)
       "outcome": {"success": false, "cause": "no_path", "detail": "..."},
       "probability": "run_0003.npz",     # optional: relative to the run file's folder, or to DIR
       # optional (other keys, e.g. "run", "attempts", are ignored):
@@ -35,14 +37,18 @@ Evaluation run (``--evaluation DIR --run I [--cell CELL]``): the run file the ev
       "assets_dir": "out/assets"         # used when --assets is not given
     }
 
-The probability npz holds ``probability [N, 2]`` (per point, finger 1 and finger 2, in [0, 1]),
-``xyz [N, 3]`` (world, metres) and ``rgb [N, 3]`` (uint8): the scan the model saw; optionally
-``part [N]`` and ``affordance [N]``. Without it the scene is scanned again and that scan is
-logged. Scan settings (for the camera images and the ``scan_reproduced`` check): the run file's
-``scan``, else ``DIR/manifest.json``'s config when its last cell is this run's, else the
-evaluator's defaults, with ``n_points`` from the npz. The replay runs the *final* tuple of the
-run (the evaluator's earlier attempts, refused at planning, are not replayed); every
-``run_episode`` starts from the scene's initial state, so that is the run's episode.
+The probability npz holds the scans the model saw, one per grasp group reached, ``xyz [G, N, 3]``
+(world, metres), ``rgb [G, N, 3]`` (uint8) and ``probability [G, N, 2]`` (per point, finger 1 and
+finger 2, in [0, 1]); optionally ``part [G, N]`` and ``affordance [G, N]``. One scan may also be
+stored without the G axis (``xyz [N, 3]``, ...: G = 1). Without the npz the scene is scanned again
+(before each group, in the replay) and those scans are logged. Scan settings (for the camera
+images and the ``scan_reproduced`` check): the run file's ``scan``, else ``DIR/manifest.json``'s
+config when its last cell is this run's, else the evaluator's defaults, with ``n_points`` from the
+npz. The replay runs the *final* tuple of the run (the evaluator's earlier attempts, refused at
+planning, are not replayed); every ``run_episode`` starts from the scene's initial state, so that
+is the run's episode. A later group's tuple drawn on its own scan is executed from the start: the
+evaluator's earlier groups planned around the tuple it anticipated on the first scan, which the
+run file does not hold, so such a replay can differ (the check of the cause says so).
 """
 
 from __future__ import annotations
@@ -57,6 +63,18 @@ from scipy.spatial.transform import Rotation
 from vmao_data.view.config import DEFAULT_ASSETS, ViewConfig, ViewError
 
 SNAP_TOLERANCE = 1e-5  # m: a stored contact this close to a seed demo / canonical cloud point is that point
+
+
+@dataclasses.dataclass
+class StoredScan:
+    """One stored scan of an episode: scan g was taken before grasp group g planned."""
+
+    xyz: np.ndarray  # [N, 3] f4, world
+    rgb: np.ndarray  # [N, 3] u1
+    part: np.ndarray | None = None  # [N] i2, -1 background
+    affordance: np.ndarray | None = None  # [N] bool
+    probability: np.ndarray | None = None  # [N, 2] a stored map (evaluation)
+    part_poses: np.ndarray | None = None  # [P, 4, 4] the parts' poses when it was taken (dataset)
 
 
 @dataclasses.dataclass
@@ -75,20 +93,32 @@ class Episode:
     assets_dir: Path
     stored: dict
     contacts_part: list | None = None  # [(part, f1, f2)] part frame, arm order (evaluation)
-    contacts_world: np.ndarray | None = None  # [A, 2, 3] at the initial state (dataset)
+    # [(f1, f2) or None] per arm: the tuple a later group's arm had until its own scan replaced it
+    contacts_anticipated: list | None = None
+    contacts_world: np.ndarray | None = None  # [A, 2, 3] world, at each arm's scan (dataset)
     contact_part: np.ndarray | None = None  # [A]
+    contact_scan: np.ndarray | None = None  # [A] the scan each arm's contacts were chosen on (None: its group's)
     initial_poses: np.ndarray | None = None  # [P, 4, 4] stored
     goal_poses: np.ndarray | None = None
     final_poses: np.ndarray | None = None
     sim_seconds: float | None = None
-    scan_xyz: np.ndarray | None = None
-    scan_rgb: np.ndarray | None = None
-    scan_part: np.ndarray | None = None
-    scan_affordance: np.ndarray | None = None
-    probability: np.ndarray | None = None
+    scans: list[StoredScan] = dataclasses.field(default_factory=list)  # [G] taken, group order; [] none stored
     snapshot_id: str | None = None
     asset_manifest: str | None = None  # sha256 of the asset manifest the episode was made with
     notes: list = dataclasses.field(default_factory=list)
+
+    # The first scan's arrays (None without a stored scan), for callers that draw one scan.
+    @property
+    def scan_xyz(self) -> np.ndarray | None:  # [N, 3]
+        return self.scans[0].xyz if self.scans else None
+
+    @property
+    def scan_rgb(self) -> np.ndarray | None:  # [N, 3]
+        return self.scans[0].rgb if self.scans else None
+
+    @property
+    def probability(self) -> np.ndarray | None:  # [N, 2]
+        return self.scans[0].probability if self.scans else None
 
 
 # ---------------------------------------------------------------- sources
@@ -117,6 +147,12 @@ def from_dataset(cfg: ViewConfig, ds=None) -> Episode:
         notes.append(f"stored seed {rec.seed} is not trial_seed({c.seed}, {rec.episode_id}); replaying the stored seed")
     episode = dict(extra.get("episode") or {"order": c.order})
     episode["seed"] = int(rec.seed)
+    scans = [StoredScan(rec.scan_xyz[g], rec.scan_rgb[g], rec.scan_part[g],
+                        part_poses=np.stack([_pose(p) for p in rec.scan_part_poses[g]]))
+             for g in range(int(rec.scans_taken))]
+    if not scans or int(np.max(rec.contact_scan)) >= len(scans):
+        raise ViewError(f"episode {rec.episode_id}: contact_scan {rec.contact_scan.tolist()} points past the "
+                        f"{len(scans)} scan(s) taken")
     info = {"dataset": ds.location, "ref": ds.ref, "snapshot_id": ds.snapshot_id,
             "episode_id": int(rec.episode_id), "seed": int(rec.seed), "asset": c.asset, "robot": c.robot,
             "arms": c.arms, "order": c.order}
@@ -128,10 +164,11 @@ def from_dataset(cfg: ViewConfig, ds=None) -> Episode:
         assets_dir=Path(cfg.assets_dir or DEFAULT_ASSETS),
         stored={"success": bool(rec.success), "cause": rec.cause, "detail": None},
         contacts_world=np.asarray(rec.contact_points, np.float64), contact_part=np.asarray(rec.contact_part, int),
+        contact_scan=np.asarray(rec.contact_scan, int),
         initial_poses=np.stack([_pose(p) for p in rec.initial_part_poses]),
         goal_poses=np.stack([_pose(p) for p in rec.goal_part_poses]),
         final_poses=np.stack([_pose(p) for p in rec.final_part_poses]), sim_seconds=float(rec.sim_seconds),
-        scan_xyz=rec.scan_xyz, scan_rgb=rec.scan_rgb, scan_part=rec.scan_part, snapshot_id=ds.snapshot_id,
+        scans=scans, snapshot_id=ds.snapshot_id,
         asset_manifest=extra.get("asset_manifest_sha256"), notes=notes)
 
 
@@ -205,7 +242,7 @@ def from_evaluation(cfg: ViewConfig) -> Episode:
         raise ViewError(f"{path}: 'outcome' must be an object with 'success', 'cause' and 'detail'")
     if not isinstance(d["contacts"], list) or not d["contacts"]:
         raise ViewError(f"{path}: 'contacts' must be a list of {{part, finger1, finger2}}, one per arm")
-    contacts = []
+    contacts, contact_scan, anticipated = [], [], []
     for i, e in enumerate(d["contacts"]):
         try:
             f1, f2 = (np.asarray(e[k], float) for k in ("finger1", "finger2"))
@@ -214,7 +251,17 @@ def from_evaluation(cfg: ViewConfig) -> Episode:
             raise ViewError(f"{path}: contacts[{i}] needs 'part' and 'finger1', 'finger2' as [x, y, z]") from None
         if f1.shape != (3,) or f2.shape != (3,) or not (np.isfinite(f1).all() and np.isfinite(f2).all()):
             raise ViewError(f"{path}: contacts[{i}]: finger points must be 3 finite numbers")
+        g = e.get("scan", 0)
+        if not isinstance(g, int) or isinstance(g, bool) or g < 0:
+            raise ViewError(f"{path}: contacts[{i}]: 'scan' must be a scan index >= 0, got {g!r}")
         contacts.append((part, f1, f2))
+        contact_scan.append(g if "scan" in e else None)
+        a = e.get("anticipated")
+        try:
+            a = None if a is None else tuple(np.asarray(a[k], float).reshape(3) for k in ("finger1", "finger2"))
+        except (KeyError, TypeError, ValueError):
+            raise ViewError(f"{path}: contacts[{i}].anticipated needs 'finger1', 'finger2' as [x, y, z]") from None
+        anticipated.append(a)
     try:
         seed, arms = int(d["seed"]), int(d["arms"])
     except (TypeError, ValueError):
@@ -231,17 +278,22 @@ def from_evaluation(cfg: ViewConfig) -> Episode:
         assets_dir=Path(cfg.assets_dir or d.get("assets_dir") or DEFAULT_ASSETS),
         stored={"success": bool(out.get("success", out["cause"] == "success")), "cause": str(out["cause"]),
                 "detail": out.get("detail")},
-        contacts_part=contacts)
+        contacts_part=contacts, contacts_anticipated=anticipated if any(a is not None for a in anticipated) else None,
+        contact_scan=None if None in contact_scan else np.array(contact_scan, int))
     if d.get("probability"):
-        arrays = _load_probability(path, Path(cfg.evaluation), d["probability"])
-        ev.probability, ev.scan_xyz, ev.scan_rgb, ev.scan_part, ev.scan_affordance = arrays
+        ev.scans = _load_probability(path, Path(cfg.evaluation), d["probability"])
         ev.info["probability"] = str(d["probability"])
-    ev.scan_settings = _scan_defaults(path, Path(cfg.evaluation), d, None if ev.scan_xyz is None else len(ev.scan_xyz))
+        if ev.contact_scan is not None and ev.contact_scan.max() >= len(ev.scans):
+            raise ViewError(f"{path}: a contact's 'scan' is {ev.contact_scan.max()}; the probability file holds "
+                            f"{len(ev.scans)} scan(s)")
+    ev.scan_settings = _scan_defaults(path, Path(cfg.evaluation), d, len(ev.scan_xyz) if ev.scans else None)
     return ev
 
 
-def _load_probability(run_path: Path, folder: Path, name: str) -> tuple:
-    """(probability [N, 2], xyz [N, 3], rgb [N, 3] u1, part [N] or None, affordance [N] or None)."""
+def _load_probability(run_path: Path, folder: Path, name: str) -> list[StoredScan]:
+    """The G scans of the npz: ``probability [G, N, 2]``, ``xyz [G, N, 3]``, ``rgb [G, N, 3]``
+    (float in [0, 1] or u1), optionally ``part [G, N]`` and ``affordance [G, N]``; or one scan
+    without the G axis (G = 1)."""
     p = Path(name)
     if not p.is_absolute():
         p = next((q for q in (run_path.parent / p, folder / p) if q.is_file()), run_path.parent / p)
@@ -261,14 +313,17 @@ def _load_probability(run_path: Path, folder: Path, name: str) -> tuple:
     xyz = np.asarray(get("xyz", "scan_xyz"), np.float32)
     rgb = get("rgb", "scan_rgb")
     rgb = np.asarray(np.clip(rgb * 255 if rgb.dtype.kind == "f" else rgb, 0, 255), np.uint8)
-    n = len(xyz)
-    if xyz.ndim != 2 or xyz.shape[1] != 3 or prob.shape != (n, 2) or rgb.shape != (n, 3):
-        raise ViewError(f"{p}: expected probability [N, 2], xyz [N, 3], rgb [N, 3]; got {list(prob.shape)}, "
-                        f"{list(xyz.shape)}, {list(rgb.shape)}")
     part, aff = arrays.get("part"), arrays.get("affordance")
-    part = np.asarray(part, np.int16) if part is not None and np.shape(part) == (n,) else None
-    aff = np.asarray(aff, bool) if aff is not None and np.shape(aff) == (n,) else None
-    return prob, xyz, rgb, part, aff
+    if xyz.ndim == 2:  # one scan, no G axis
+        xyz, prob, rgb = xyz[None], prob[None], rgb[None]
+        part, aff = (None if a is None else np.asarray(a)[None] for a in (part, aff))
+    g, n = xyz.shape[:2] if xyz.ndim == 3 else (0, 0)
+    if xyz.shape != (g, n, 3) or prob.shape != (g, n, 2) or rgb.shape != (g, n, 3) or g < 1:
+        raise ViewError(f"{p}: expected probability [G, N, 2], xyz [G, N, 3], rgb [G, N, 3] (or each without G); "
+                        f"got {list(prob.shape)}, {list(xyz.shape)}, {list(rgb.shape)}")
+    part = np.asarray(part, np.int16) if part is not None and np.shape(part) == (g, n) else [None] * g
+    aff = np.asarray(aff, bool) if aff is not None and np.shape(aff) == (g, n) else [None] * g
+    return [StoredScan(xyz[i], rgb[i], part[i], aff[i], prob[i]) for i in range(g)]
 
 
 # ---------------------------------------------------------------- replay
@@ -307,7 +362,7 @@ def replay_contacts(ep: Episode, scene, cloud: dict) -> tuple[list, int]:
                      if d["part"] == n] for k, n in enumerate(names)}
         for arm, part in enumerate(ep.contact_part):
             part = int(part)
-            T = ep.initial_poses[part]
+            T = ep.scans[int(ep.contact_scan[arm])].part_poses[part] if ep.scans else ep.initial_poses[part]
             local = [T[:3, :3].T @ (f - T[:3, 3]) for f in ep.contacts_world[arm]]
             demo = next((pair for pair in demos.get(part, []) if all(
                 np.linalg.norm(q - x) <= SNAP_TOLERANCE for q, x in zip(pair, local))), None)
