@@ -301,12 +301,23 @@ def seed_pairs(category: str, mesh: trimesh.Trimesh, points: np.ndarray, normals
     return np.zeros((0, 2, 3)), preferred
 
 
+DEMO_WIDTH_MARGIN = 0.25  # relative widening of the seed demos' width range for sampled tuples
+
+
 def grasp_width_of(asset: dict) -> tuple[float, float]:
-    """(min, max) finger separation (m) of an asset's seed demos, from its ``asset.json``
-    (``affordance.grasp_width``, recorded where the category's rule sets one; the legacy range
-    otherwise): the widths a sampled contact tuple must keep to be graspable."""
+    """(min, max) finger separation (m) a sampled contact tuple must keep to be graspable, from the
+    asset's ``asset.json``: ``affordance.grasp_width`` where the category's rule records one; else the
+    range of its seed demos' widths widened by ``DEMO_WIDTH_MARGIN`` either way, inside the legacy
+    range. (The legacy range alone, 0.5-4 cm, admits two points side by side on one face of a
+    plier handle, 1 cm apart, which a pinch across the 2.3 cm handle never touches.)"""
     w = asset.get("affordance", {}).get("grasp_width")
-    return (LEGACY_GRASP.min, LEGACY_GRASP.max) if w is None else (float(w[0]), float(w[1]))
+    if w is not None:
+        return float(w[0]), float(w[1])
+    widths = [float(np.linalg.norm(np.subtract(d["finger2"], d["finger1"]))) for d in asset.get("seed_demos", [])]
+    if not widths:
+        return LEGACY_GRASP.min, LEGACY_GRASP.max
+    return (max(LEGACY_GRASP.min, min(widths) * (1 - DEMO_WIDTH_MARGIN)),
+            min(LEGACY_GRASP.max, max(widths) * (1 + DEMO_WIDTH_MARGIN)))
 
 
 def demo_pairs(category: str, pairs: np.ndarray, anchor: np.ndarray | None, axis: np.ndarray | None,

@@ -102,6 +102,20 @@ def _run(cfg: EvaluateConfig, r: int, cell_dir: Path) -> dict:
         return _run_one(cfg, r, cell_dir)
 
 
+# Parts whose affordance rule closes "horizontal_across" (pliers, sticks) lie flat on the table and
+# are pinched across: a sampled pair may tilt its closing axis by at most 30 degrees out of the
+# horizontal until the object is lifted (the appendix: after lifting, vertical grasps are feasible).
+HORIZONTAL_RISE = 0.5  # sin 30 deg
+
+
+def on_table_rise(asset: dict) -> float | None:
+    """The largest sine of a sampled closing axis above the horizontal while the object rests on
+    the table (None: no limit; laptops are pinched top and bottom at the overhanging base)."""
+    from vmao_data.affordance import rule_for
+
+    return HORIZONTAL_RISE if rule_for(asset.get("category", "")).closing == "horizontal_across" else None
+
+
 class _GroupSampler:
     """Contact tuples for one run, each grasp group's drawn from the scan it meets (paper 3.2:
     P(g1 | p(0)) P(g2 | p(1)) ...): the first group's from the scan of the initial scene (``attempts``
@@ -120,6 +134,7 @@ class _GroupSampler:
         self.scan_cfg = ScanConfig(width=cfg.scan_width, height=cfg.scan_height, n_points=cfg.scan_points)
         self.estimator = ICPEstimator() if cfg.estimator == "icp" else OracleEstimator()
         self.width = grasp_width_of(scene.asset)
+        self.max_rise = on_table_rise(scene.asset)
         self.renderer = RGBDRenderer(scene.model, cfg.scan_width, cfg.scan_height)
         self.scans, self.estimates, self.maps = [], [], []  # per scan taken in the current attempt
         self.drawn: dict[int, tuple] = {}  # arm -> (ContactTuple, scan index) drawn by the hook
@@ -147,9 +162,11 @@ class _GroupSampler:
         self.maps.append(self._probability_map(scan))
         return scan
 
-    def draws(self, scan, parts: list[int], k: int, stream: int) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    def draws(self, scan, parts: list[int], k: int, stream: int, on_table: bool
+              ) -> dict[int, tuple[np.ndarray, np.ndarray]]:
         """Per part: ``k`` tuples inside its affordance region of ``scan``, each a pair of points
-        the gripper can close on (the seed demos' width range): (indices [k, 2], points [k, 2, 3])."""
+        the gripper can close on (the seed demos' width range; while the parts lie on the table,
+        the closing axis of :func:`on_table_rise`): (indices [k, 2], points [k, 2, 3])."""
         import torch
 
         from vmao_model.data import rgb_to_float
@@ -163,7 +180,8 @@ class _GroupSampler:
             if not bool(mask.any()):
                 raise VmaoError(f"seed {self.seed}: part {self.scene.part_names[i]!r} has no affordance points "
                                 f"in scan {len(self.scans) - 1}")
-            idx, pts = sample_contact_tuples(self.model, xyz, rgb, mask, k, generator=gen, width=self.width)
+            idx, pts = sample_contact_tuples(self.model, xyz, rgb, mask, k, generator=gen, width=self.width,
+                                             max_rise=self.max_rise if on_table else None)
             out[i] = (idx.numpy(), pts.numpy())
         return out
 
@@ -187,7 +205,7 @@ class _GroupSampler:
             except PoseEstimationError as e:  # the run's outcome, not a crash of the evaluation
                 raise EpisodeFailure("perception_failed", f"scan before group {g}: {e}") from None
             parts = [contacts_of_arm[k].part for k in group]
-            draws = self.draws(scan, parts, 1, stream=g)
+            draws = self.draws(scan, parts, 1, stream=g, on_table=False)  # an earlier group lifted the object
             new = {k: self.contact(contacts_of_arm[k].part, draws[contacts_of_arm[k].part], 0) for k in group}
             self.drawn.update({k: (c, len(self.scans) - 1) for k, c in new.items()})
             return new
@@ -227,7 +245,7 @@ def _run_one(cfg: EvaluateConfig, r: int, cell_dir: Path) -> dict:
         parts = list(range(len(scene.part_names)))
         # Every part drawn on the first scan: the first group grasps its draws; a later group's are
         # what the planner anticipates for it (room to leave) until its own scan replaces them.
-        draws = sampler.draws(first, parts, cfg.attempts, stream=0)
+        draws = sampler.draws(first, parts, cfg.attempts, stream=0, on_table=True)
         first_group = set(grasp_groups(cfg.order, len(parts))[0])
         outcome, attempts, contacts = None, 0, []
         for a in range(cfg.attempts):

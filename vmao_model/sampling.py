@@ -64,20 +64,25 @@ def best_distinct_pairs(logits: torch.Tensor, mask: torch.Tensor, k: int) -> tor
 
 
 def best_pairs_within(logits: torch.Tensor, xyz: torch.Tensor, width: tuple[float, float], k: int = 1,
-                      candidates: int = WIDTH_CANDIDATES) -> torch.Tensor:
+                      candidates: int = WIDTH_CANDIDATES, max_rise: float | None = None) -> torch.Tensor:
     """Per map, the ``k`` most probable pairs of distinct points at a distance within ``width``
     (m): ``logits [B, N, 2]`` (masked points at -inf), ``xyz [N, 3]`` -> ``[B, k, 2]``. Pairs are
     sought among each finger's ``candidates`` most probable points; where fewer than ``k`` such
     pairs exist there, the rest are the best pairs regardless of width (the planner then refuses
-    them, as it would have)."""
+    them, as it would have). ``max_rise``: a feasible pair's closing axis also rises at most this
+    sine out of the horizontal plane (z up): a part that lies flat on the table and is pinched
+    across, such as a plier half, cannot be pinched top to bottom, one finger under the table."""
     lo, hi = width
     c = min(max(candidates, k + 1), logits.shape[1])
     score = F.logsigmoid(logits.float())
     v1, i1 = score[..., 0].topk(c, dim=1)  # [B, c]
     v2, i2 = score[..., 1].topk(c, dim=1)
-    dist = (xyz[i1].unsqueeze(2) - xyz[i2].unsqueeze(1)).norm(dim=-1)  # [B, c, c]
+    diff = xyz[i1].unsqueeze(2) - xyz[i2].unsqueeze(1)  # [B, c, c, 3]
+    dist = diff.norm(dim=-1)  # [B, c, c]
     distinct = i1.unsqueeze(2) != i2.unsqueeze(1)
     ok = distinct & (dist >= lo) & (dist <= hi)
+    if max_rise is not None:
+        ok &= diff[..., 2].abs() <= max_rise * dist
     total = v1.unsqueeze(2) + v2.unsqueeze(1)
     # Feasible pairs first, then the others, each group by probability: feasible scores shifted to
     # >= 0, the others to <= -1 (exact whatever the logits' range); a point with itself or a masked
@@ -103,6 +108,7 @@ def sample_contact_tuples(
     generator: torch.Generator | None = None,
     decode_batch: int = 8,
     width: tuple[float, float] | None = None,
+    max_rise: float | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """K contact tuples for one scene.
 
@@ -112,7 +118,8 @@ def sample_contact_tuples(
     encodes the scene once and decodes ``decode_batch`` latent codes at a time. ``generator``
     draws the CVAE's codes (unused for Top-1). ``width`` (min, max) m: each row is the most
     probable pair the gripper can close on (:func:`best_pairs_within`; Top-1: its k best);
-    None: the two fingers' argmax (CVAE), the k best distinct pairs (Top-1).
+    None: the two fingers' argmax (CVAE), the k best distinct pairs (Top-1). ``max_rise`` (with
+    ``width``): the closing axis's largest sine above the horizontal (:func:`best_pairs_within`).
     """
     if not isinstance(model, (ContactCVAE, Top1Baseline)):
         raise TypeError(f"sample_contact_tuples: expected ContactCVAE or Top1Baseline, got {type(model).__name__}")
@@ -134,7 +141,7 @@ def sample_contact_tuples(
                 indices = best_distinct_pairs(logits, mask_d, k)
             else:
                 logits = logits.masked_fill(~mask_d.view(-1, 1), float("-inf"))
-                indices = best_pairs_within(logits[None], xyz_b[0], width, k)[0]
+                indices = best_pairs_within(logits[None], xyz_b[0], width, k, max_rise=max_rise)[0]
         else:
             z = model.sample_z(k, generator)
             chunks = []
@@ -146,7 +153,7 @@ def sample_contact_tuples(
                 if width is None:
                     chunks.append(logits.argmax(dim=1))  # [b, 2]
                 else:
-                    chunks.append(best_pairs_within(logits, xyz_b[0], width)[:, 0])
+                    chunks.append(best_pairs_within(logits, xyz_b[0], width, max_rise=max_rise)[:, 0])
             indices = torch.cat(chunks)
     finally:
         model.train(was_training)

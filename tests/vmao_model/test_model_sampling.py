@@ -144,3 +144,14 @@ def test_best_pairs_within_keeps_feasible_pairs_first_at_any_logit_scale():
     logits = torch.tensor([[[1e5, 1e5], [0.0, 9e4], [-5e4, -1e5]]])  # and they score far below the others
     pairs = best_pairs_within(logits, xyz, (0.0205, 0.06), k=3, candidates=3)[0].tolist()
     assert pairs == [[2, 0], [0, 2], [0, 1]]  # the feasible ones by probability, then the best other pair
+
+
+def test_best_pairs_within_a_rise_limit_keeps_closing_axes_near_horizontal():
+    """With ``max_rise``, a pair pinching top to bottom (a plier half flat on the table) is not feasible."""
+    from vmao_model.sampling import best_pairs_within
+
+    xyz = torch.tensor([[0.0, 0, 0], [0.0, 0, 0.015], [0.02, 0, 0.0]])
+    logits = torch.tensor([[[5.0, 0.0], [0.0, 5.0], [-3.0, -3.0]]])  # the vertical pair (0, 1) scores best
+    assert best_pairs_within(logits, xyz, (0.01, 0.06), k=1)[0].tolist() == [[0, 1]]
+    # (0, 2) is level; (0, 1) rises 1.0 (sine), (2, 1) 0.6: above 0.5
+    assert best_pairs_within(logits, xyz, (0.01, 0.06), k=1, max_rise=0.5)[0].tolist() == [[0, 2]]
