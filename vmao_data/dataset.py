@@ -55,6 +55,7 @@ import zarr
 
 from vmao_data.errors import VmaoError
 from vmao_data.numerics import numerics_info
+from vmao_data.orders import grasp_groups
 
 FORMAT = "vmao.contact-episodes"
 SCHEMA_VERSION = 2
@@ -181,8 +182,6 @@ class DatasetConfig:
     @property
     def scans(self) -> int:
         """G: scans per episode, one before each grasp group of ``order``."""
-        from vmao_data.orders import grasp_groups
-
         try:
             return len(grasp_groups(self.order, self.parts))
         except ValueError as e:

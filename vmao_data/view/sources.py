@@ -28,7 +28,8 @@ Evaluation run (``--evaluation DIR --run I [--cell CELL]``): the run file the ev
         {"part": "link_0",               #   part name (or index into asset.json's parts)
          "finger1": [x, y, z],           #   part frame, metres (as execute's contacts file)
          "finger2": [x, y, z],
-         "scan": 0}, ...],               #   optional: the scan it was drawn on (default: its group's)
+         "scan": 0,                      #   optional: the scan it was drawn on (default: its group's)
+         "anticipated": {"finger1": [x, y, z], "finger2": [x, y, z]}}, ...],  # optional, see below
       "outcome": {"success": false, "cause": "no_path", "detail": "..."},
       "probability": "run_0003.npz",     # optional: relative to the run file's folder, or to DIR
       # optional (other keys, e.g. "run", "attempts", are ignored):
@@ -46,9 +47,11 @@ images and the ``scan_reproduced`` check): the run file's ``scan``, else ``DIR/m
 config when its last cell is this run's, else the evaluator's defaults, with ``n_points`` from the
 npz. The replay runs the *final* tuple of the run (the evaluator's earlier attempts, refused at
 planning, are not replayed); every ``run_episode`` starts from the scene's initial state, so that
-is the run's episode. A later group's tuple drawn on its own scan is executed from the start: the
-evaluator's earlier groups planned around the tuple it anticipated on the first scan, which the
-run file does not hold, so such a replay can differ (the check of the cause says so).
+is the run's episode. A later group's tuple drawn on its own scan comes with the one the evaluator
+anticipated on the first scan (``anticipated``), which the earlier groups planned around: the
+replay starts from that one and swaps the drawn one in before the group plans, as the run did. A
+run file without it executes the drawn tuple from the start, and such a replay can differ (the
+check of the cause says so).
 """
 
 from __future__ import annotations
