@@ -9,6 +9,13 @@ camera frame. A MuJoCo camera looks along its -z axis with +y up: ``R_cv = R_mj 
 segmentation pass whose depth buffer gives metric depth (z along the optical axis, metres; the
 reverse-Z conversion of ``mujoco.Renderer.enable_depth_rendering()``, which the tests compare
 against) and whose colour buffer gives geom ids.
+
+A view can be rendered in a *window*, a pixel rectangle of the full image: the camera's frustum is
+narrowed to that rectangle (``mjvGLCamera.frustum_center/bottom/top/width``) and only its pixels are
+drawn, with the geoms outside the narrowed frustum skipped. A scan needs only the pixels around the
+object, and on a software renderer drawing cost follows the pixels and the geoms in view, so this
+is 2-3x cheaper per view. The projection matrix differs in its last bits from the full view's, so
+a few pixels on silhouette edges can fall to the other geom (20 of 12,000 in the test scene).
 """
 
 from __future__ import annotations
@@ -70,12 +77,14 @@ def project(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
 
 @dataclasses.dataclass
 class Frame:
-    """One view: ``rgb [H, W, 3] u1``, ``depth [H, W] f4`` metres (0: nothing within range),
-    ``geom [H, W] i4`` geom id per pixel (-1: background or not a geom)."""
+    """One view: ``rgb [h, w, 3] u1``, ``depth [h, w] f4`` metres (0: nothing within range),
+    ``geom [h, w] i4`` geom id per pixel (-1: background or not a geom). ``window = (u0, v0, w, h)``:
+    the arrays hold pixels u0..u0+w-1, v0..v0+h-1 of the full image (the whole image by default)."""
 
     rgb: np.ndarray | None
     depth: np.ndarray
     geom: np.ndarray
+    window: tuple[int, int, int, int] | None = None
 
 
 class RGBDRenderer:
@@ -106,9 +115,7 @@ class RGBDRenderer:
         self.option.tendongroup[:] = 0
         self._cam = mujoco.MjvCamera()
         self._cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
-        self._rect = mujoco.MjrRect(0, 0, width, height)
-        self._rgb = np.empty((height, width, 3), np.uint8)
-        self._depth = np.empty((height, width), np.float32)
+        self._set_view((0, 0, width, height))
 
     def camera_id(self, camera: int | str) -> int:
         cid = camera if isinstance(camera, int) else mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
@@ -119,14 +126,46 @@ class RGBDRenderer:
     def K(self, camera: int | str) -> np.ndarray:
         return intrinsics(float(self.model.cam_fovy[self.camera_id(camera)]), self.width, self.height)
 
-    def update(self, data: mujoco.MjData, camera: int | str) -> None:
-        """Build the render scene of ``data`` seen from ``camera``."""
+    def _set_view(self, window: tuple[int, int, int, int]) -> None:
+        self.window = window
+        w, h = window[2], window[3]
+        if getattr(self, "_rgb", None) is None or self._rgb.shape[:2] != (h, w):
+            self._rect = mujoco.MjrRect(0, 0, w, h)
+            self._rgb = np.empty((h, w, 3), np.uint8)
+            self._depth = np.empty((h, w), np.float32)
+
+    def update(self, data: mujoco.MjData, camera: int | str,
+               window: tuple[int, int, int, int] | None = None) -> None:
+        """Build the render scene of ``data`` seen from ``camera``; ``window = (u0, v0, w, h)``
+        restricts the next passes to that pixel rectangle (module docstring)."""
+        full = (0, 0, self.width, self.height)
+        window = full if window is None else tuple(int(x) for x in window)
+        u0, v0, w, h = window
+        if w < 1 or h < 1 or u0 < 0 or v0 < 0 or u0 + w > self.width or v0 + h > self.height:
+            raise RenderError(f"window {window} is not inside the {self.width}x{self.height} image")
         self._cam.fixedcamid = self.camera_id(camera)
         mujoco.mjv_updateScene(self.model, data, self.option, None, self._cam, mujoco.mjtCatBit.mjCAT_ALL.value,
                                self.scene)
         self.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0  # floor reflections: a second pass, not needed
+        self._set_view(window)
+        if window != full:
+            self._narrow_frustum(window)
         if self.cull:
             self._cull_outside_view()
+
+    def _narrow_frustum(self, window: tuple[int, int, int, int]) -> None:
+        """Cut both scene cameras' frusta (mjr_render averages them) to the window's pixels.
+        Near-plane coordinates: the full image spans x = centre ± aspect * (top - bottom) / 2 (left to
+        right) and y = bottom..top (image bottom to top); ``frustum_width`` is the half width."""
+        u0, v0, w, h = window
+        for c in (self.scene.camera[0], self.scene.camera[1]):
+            top, bottom, centre = c.frustum_top, c.frustum_bottom, c.frustum_center
+            pitch = (top - bottom) / self.height  # near-plane size of a pixel (square pixels)
+            left = centre - 0.5 * self.width * pitch
+            c.frustum_center = left + (u0 + 0.5 * w) * pitch
+            c.frustum_width = 0.5 * w * pitch
+            c.frustum_bottom = bottom + (self.height - v0 - h) * pitch  # OpenGL rows count from the bottom
+            c.frustum_top = bottom + (self.height - v0) * pitch
 
     def _cull_outside_view(self) -> None:
         """Skip the geoms whose bounding sphere lies wholly outside the view frustum (enlarged by a
@@ -148,7 +187,8 @@ class RGBDRenderer:
         rel = centre - np.asarray(cam.pos, np.float64)
         x, y, z = ((rel * axis).sum(1) for axis in (right, up, forward))  # camera frame, z into the view
         near = float(cam.frustum_near)
-        half = 1.25 * 0.5 * self.width / self.height * (cam.frustum_top - cam.frustum_bottom)
+        w, h = self.window[2], self.window[3]
+        half = 1.25 * 0.5 * w / h * (cam.frustum_top - cam.frustum_bottom)
         margin = 0.125 * (cam.frustum_top - cam.frustum_bottom)
         out = z + radius < near  # wholly behind the near plane
         for coord, lo, hi in ((x, cam.frustum_center - half, cam.frustum_center + half),
@@ -204,12 +244,13 @@ class RGBDRenderer:
         depth[(depth >= self.max_depth) | (geom < 0)] = 0.0
         return depth, geom
 
-    def render(self, data: mujoco.MjData, camera: int | str, rgb: bool = True) -> Frame:
-        """Colour (optional), depth and geom ids of one view."""
-        self.update(data, camera)
+    def render(self, data: mujoco.MjData, camera: int | str, rgb: bool = True,
+               window: tuple[int, int, int, int] | None = None) -> Frame:
+        """Colour (optional), depth and geom ids of one view, or of a window of it."""
+        self.update(data, camera, window)
         colour = self.rgb() if rgb else None
         depth, geom = self.depth_geom()
-        return Frame(colour, depth, geom)
+        return Frame(colour, depth, geom, self.window)
 
     def _linear_depth(self, buf: np.ndarray) -> np.ndarray:
         """Reverse-Z depth buffer -> metres along the optical axis (as ``mujoco.Renderer``)."""

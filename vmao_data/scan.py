@@ -2,7 +2,8 @@
 
 ``scan_scene(scene, ScanConfig) -> Scan`` (paper 3.4):
 
-1. render each scan camera (``Scene.camera_names``): colour, metric depth, geom ids;
+1. render each scan camera (``Scene.camera_names``): colour, metric depth, geom ids, in the window
+   of pixels that can see the crop box (step 2; :func:`crop_window`);
 2. back-project every pixel with depth into the world frame, keep those inside the crop box (the
    object's xy bounding box ± ``crop_margin``, from just below the table top to ``crop_height``
    above it); a pixel's part is its geom's part (``Scene.geom_part``, -1 for table, robots, ...);
@@ -169,27 +170,35 @@ def scan_scene(scene: Scene, cfg: ScanConfig = ScanConfig(), data: mujoco.MjData
 
 def _scan(scene: Scene, cfg: ScanConfig, data: mujoco.MjData, renderer: RGBDRenderer) -> Scan:
     t0 = time.perf_counter()
-    cams = [scene.model.camera(n).id for n in scene.camera_names]
-    frames = [renderer.render(data, c) for c in cams]
-    t1 = time.perf_counter()
-
     cloud = CanonicalCloud.load(scene.asset)
     poses = scene.part_poses(data)
     mesh_xyz = cloud.world(poses)
     top = scene.table_top_z
     lo = np.array([*(mesh_xyz[:, :2].min(0) - cfg.crop_margin), top - cfg.crop_below])
     hi = np.array([*(mesh_xyz[:, :2].max(0) + cfg.crop_margin), top + cfg.crop_height])
+    cams = [scene.model.camera(n).id for n in scene.camera_names]
     Ks = np.stack([renderer.K(c) for c in cams])
     w2c = np.stack([invert(cam_to_world(data, c)) for c in cams])
+    # Only the pixels that can see the crop box are drawn (rendering.py: windows).
+    windows = [crop_window(lo, hi, T, K, cfg.width, cfg.height) for T, K in zip(w2c, Ks)]
+    frames = [renderer.render(data, c, window=win) if win is not None else None for c, win in zip(cams, windows)]
+    t1 = time.perf_counter()
+
     xyz, rgb, part = [], [], []
     for f, K, c in zip(frames, Ks, cams):
+        if f is None:
+            continue
         v, u = np.nonzero(f.depth > 0)
-        p = transform_points(cam_to_world(data, c).astype(np.float32), backproject_pixels(u, v, f.depth[v, u], K))
+        u0, v0 = f.window[:2]
+        p = transform_points(cam_to_world(data, c).astype(np.float32),
+                             backproject_pixels(u + u0, v + v0, f.depth[v, u], K))
         inside = np.all((p >= lo) & (p <= hi), axis=1)
         v, u = v[inside], u[inside]
         xyz.append(p[inside])
         rgb.append(f.rgb[v, u])
         part.append(scene.geom_part[f.geom[v, u]])
+    if not xyz:
+        raise ScanError(f"no scan camera of {scene.asset['name']} sees the crop box {lo.round(3)}..{hi.round(3)}")
     xyz, rgb, part = np.concatenate(xyz), np.concatenate(rgb), np.concatenate(part).astype(np.int16)
     affordance = _nearest_affordance(xyz, part, poses, cloud)
     from_mesh = np.zeros(len(xyz), bool)
@@ -207,6 +216,9 @@ def _scan(scene: Scene, cfg: ScanConfig, data: mujoco.MjData, renderer: RGBDRend
     idx = fpsample.bucket_fps_kdline_sampling(xyz, cfg.n_points, h=cfg.fps_bucket_height, start_idx=0)
     idx = np.asarray(idx, np.int64)
     t3 = time.perf_counter()
+    shown = None
+    if cfg.keep_images:  # whole images for display; the points above come from the windows alone
+        shown = [renderer.render(data, c) for c in cams]
     return Scan(xyz=np.ascontiguousarray(xyz[idx], np.float32), rgb=rgb[idx], part=part[idx],
                 affordance=affordance[idx], from_mesh=from_mesh[idx], K=Ks, world_to_cam=w2c,
                 camera_names=tuple(scene.camera_names), image_size=(cfg.width, cfg.height),
@@ -214,9 +226,28 @@ def _scan(scene: Scene, cfg: ScanConfig, data: mujoco.MjData, renderer: RGBDRend
                 asset=scene.asset["name"], part_names=scene.part_names, seed=scene.cfg.seed,
                 timings={"render": t1 - t0, "fuse": t2 - t1, "sample": t3 - t2, "total": t3 - t0,
                          "points_before_sampling": int(len(xyz))},
-                frames=frames if cfg.keep_images else None,
-                part_images=[np.where(f.geom >= 0, scene.geom_part[f.geom], -1).astype(np.int16) for f in frames]
-                if cfg.keep_images else None)
+                frames=shown,
+                part_images=[np.where(f.geom >= 0, scene.geom_part[f.geom], -1).astype(np.int16) for f in shown]
+                if shown is not None else None)
+
+
+def crop_window(lo: np.ndarray, hi: np.ndarray, world_to_cam: np.ndarray, K: np.ndarray, width: int, height: int
+                ) -> tuple[int, int, int, int] | None:
+    """Pixel rectangle ``(u0, v0, w, h)`` that holds every pixel whose centre sees a point of the box
+    ``lo..hi`` [3] (world), or None when the box is out of view. A point of the box projects inside
+    the hull of the corners' projections when all corners lie in front of the camera; otherwise the
+    whole image is returned. One pixel of margin on each side."""
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    cam = transform_points(world_to_cam, corners)  # [8, 3]
+    if np.any(cam[:, 2] <= 1e-6):
+        return (0, 0, width, height)
+    uv = cam[:, :2] / cam[:, 2:3] * K[[0, 1], [0, 1]] + K[[0, 1], [2, 2]]  # pinhole, no skew
+    u0, v0 = np.floor(uv.min(0)).astype(int) - 1
+    u1, v1 = np.ceil(uv.max(0)).astype(int) + 2  # exclusive
+    u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1, width), min(v1, height)
+    if u1 <= u0 or v1 <= v0:
+        return None
+    return (int(u0), int(v0), int(u1 - u0), int(v1 - v0))
 
 
 def _nearest_affordance(xyz: np.ndarray, part: np.ndarray, poses: np.ndarray, cloud: CanonicalCloud) -> np.ndarray:

@@ -243,3 +243,44 @@ def test_geoms_outside_the_view_are_skipped_and_no_pixel_changes(catalog_assets)
                 np.testing.assert_array_equal(a.rgb, b.rgb)
                 np.testing.assert_array_equal(a.depth, b.depth)
                 np.testing.assert_array_equal(a.geom, b.geom)
+
+
+def test_a_window_renders_the_full_views_pixels_and_holds_the_crop_box(scene):
+    """The window's pixels are the full view's (depth to float rounding, geom ids but for a few
+    silhouette pixels), a culled window draws fewer geoms, and every full-view pixel whose point
+    lies in the scan's crop box falls inside :func:`crop_window`."""
+    from vmao_data.rendering import backproject_pixels
+    from vmao_data.scan import crop_window
+    from vmao_data.numerics import transform_points
+
+    W, H = SMALL.width, SMALL.height
+    s = scan_scene(scene, SMALL)
+    lo, hi = s.crop
+    areas = []
+    with RGBDRenderer(scene.model, W, H) as r:
+        for i, name in enumerate(scene.camera_names):
+            full = r.render(scene.data, name)
+            drawn_full = sum(r.scene.geoms[j].type != mujoco.mjtGeom.mjGEOM_NONE for j in range(r.scene.ngeom))
+            win = crop_window(lo, hi, s.world_to_cam[i], s.K[i], W, H)
+            assert win is not None
+            areas.append(win[2] * win[3])
+            u0, v0, w, h = win
+            part = r.render(scene.data, name, window=win)
+            drawn = sum(r.scene.geoms[j].type != mujoco.mjtGeom.mjGEOM_NONE for j in range(r.scene.ngeom))
+            assert part.window == win and part.depth.shape == (h, w) and part.rgb.shape == (h, w, 3)
+            assert drawn <= drawn_full
+            ref_geom = full.geom[v0:v0 + h, u0:u0 + w]
+            same = part.geom == ref_geom
+            assert same.mean() > 0.99
+            np.testing.assert_allclose(part.depth[same], full.depth[v0:v0 + h, u0:u0 + w][same], atol=1e-5)
+            v, u = np.nonzero(full.depth > 0)
+            p = transform_points(cam_to_world(scene.data, scene.model.camera(name).id).astype(np.float32),
+                                 backproject_pixels(u, v, full.depth[v, u], s.K[i]))
+            inside = np.all((p >= lo) & (p <= hi), axis=1)
+            assert inside.sum() > 100
+            assert np.all((u[inside] >= u0) & (u[inside] < u0 + w) & (v[inside] >= v0) & (v[inside] < v0 + h))
+        assert min(areas) < W * H  # the laptop fills most of a view (84-98 %), pliers a fifth
+        with pytest.raises(Exception, match="not inside"):
+            r.render(scene.data, scene.camera_names[0], window=(W - 4, 0, 8, 8))
+    assert crop_window(lo + 100.0, hi + 100.0, s.world_to_cam[0], s.K[0], W, H) is None  # far out of view
+    assert len(s.frames) == len(scene.camera_names) and s.frames[0].depth.shape == (H, W)  # kept images: whole
