@@ -91,11 +91,15 @@ class RGBDRenderer:
     """Offscreen renderer for one model at one image size. Not thread-safe; ``close()`` when done.
 
     ``geomgroup``: which geom groups the camera sees (default: visuals only, group 1). Sites,
-    the goal ghost (group 2) and collision hulls (0, 3) are hidden.
+    the goal ghost (group 2) and collision hulls (0, 3) are hidden. ``samples``: multisampling of
+    the offscreen buffer (the model's ``offsamples`` is 4). The default 0 draws no antialiasing:
+    depth and geom ids are the same either way (tests compare), only colour edges differ, and on
+    llvmpipe 4x multisampling costs a third of a view.
     """
 
     def __init__(self, model: mujoco.MjModel, width: int, height: int,
-                 geomgroup: tuple[int, ...] = (0, 1, 0, 0, 0, 0), max_depth: float = 10.0, cull: bool = True):
+                 geomgroup: tuple[int, ...] = (0, 1, 0, 0, 0, 0), max_depth: float = 10.0, cull: bool = True,
+                 samples: int = 0):
         if width > model.vis.global_.offwidth or height > model.vis.global_.offheight:
             raise RenderError(f"image {width}x{height} exceeds the model's offscreen buffer "
                               f"{model.vis.global_.offwidth}x{model.vis.global_.offheight}")
@@ -105,7 +109,12 @@ class RGBDRenderer:
         self.max_depth, self.cull = max_depth, cull
         self._gl = mujoco.GLContext(width, height)
         self._gl.make_current()
-        self._ctx = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100.value)
+        model_samples = model.vis.quality.offsamples
+        model.vis.quality.offsamples = samples  # read once, when the context makes its buffers
+        try:
+            self._ctx = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100.value)
+        finally:
+            model.vis.quality.offsamples = model_samples
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._ctx)
         self._ctx.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
         self.scene = mujoco.MjvScene(model, maxgeom=10000)

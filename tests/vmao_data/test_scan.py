@@ -284,3 +284,17 @@ def test_a_window_renders_the_full_views_pixels_and_holds_the_crop_box(scene):
             r.render(scene.data, scene.camera_names[0], window=(W - 4, 0, 8, 8))
     assert crop_window(lo + 100.0, hi + 100.0, s.world_to_cam[0], s.K[0], W, H) is None  # far out of view
     assert len(s.frames) == len(scene.camera_names) and s.frames[0].depth.shape == (H, W)  # kept images: whole
+
+
+def test_multisampling_changes_colour_edges_only(scene):
+    """The default renderer draws without multisampling (rendering.RGBDRenderer: samples): depth and
+    geom ids equal those of the model's 4x multisampled buffer; colour differs on edges only."""
+    assert scene.model.vis.quality.offsamples == 4
+    with RGBDRenderer(scene.model, 160, 120) as plain, RGBDRenderer(scene.model, 160, 120, samples=4) as msaa:
+        assert scene.model.vis.quality.offsamples == 4  # the model is left as it was
+        for cam in scene.camera_names[:2]:
+            a, b = plain.render(scene.data, cam), msaa.render(scene.data, cam)
+            np.testing.assert_array_equal(a.depth, b.depth)
+            np.testing.assert_array_equal(a.geom, b.geom)
+            differs = np.any(a.rgb != b.rgb, axis=-1)
+            assert 0 < differs.mean() < 0.2
