@@ -138,6 +138,30 @@ def _opening_range(m: mujoco.MjModel, d: mujoco.MjData, arm: Arm) -> tuple[float
     return seps[0], seps[1]
 
 
+def finger_points(m: mujoco.MjModel, d: mujoco.MjData, arm: Arm, grip: np.ndarray) -> np.ndarray:
+    """[M, 3] points of the finger geoms in the grip-site frame, with the fingers at ctrl ``grip``:
+    a mesh geom's vertices (its collision shape is their hull), any other geom's bounding-box
+    corners (exact for the boxes of both grippers' pads). Where a grasp pose puts the fingertips, in
+    any orientation (``grasp_candidates`` keeps them above the table). ``d`` is only read."""
+    scratch = mujoco.MjData(m)
+    scratch.qpos[:] = d.qpos
+    set_fingers(m, scratch, arm, grip)
+    mujoco.mj_kinematics(m, scratch)
+    R, p = _site_frame(scratch, arm)
+    signs = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], float)
+    out = []
+    for g in np.concatenate(arm.finger_geoms):
+        if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH:
+            mesh = m.geom_dataid[g]
+            local = m.mesh_vert[m.mesh_vertadr[mesh]:m.mesh_vertadr[mesh] + m.mesh_vertnum[mesh]].astype(float)
+        else:
+            local = m.geom_aabb[g, :3] + m.geom_aabb[g, 3:] * signs
+        G = scratch.geom_xmat[g].reshape(3, 3)
+        world = (local[:, None, :] * G[None, :, :]).sum(-1) + scratch.geom_xpos[g]  # [n, 3]
+        out.append(((world - p)[:, :, None] * R[None, :, :]).sum(1))  # R^T (world - p), no BLAS
+    return np.concatenate(out)
+
+
 def hand_geoms(m: mujoco.MjModel, arm: Arm) -> np.ndarray:
     """The collision geoms of the arm's gripper (robosuite names them ``gripperN_...``)."""
     return np.array([g for g in arm.geoms if m.geom(g).name.startswith("gripper")], int)

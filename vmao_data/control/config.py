@@ -27,6 +27,7 @@ class EpisodeConfig:
     ik_restarts: int = 6
     ik_solutions: int = 4  # IK solutions tried per grasp pose before giving the pose up
     arm_clearance: float = 0.02  # m kept between different arms in planned configurations
+    hand_clearance: float = 0.005  # m kept between two hands that both hold (or close on) their parts
     object_clearance: float = 0.01  # m kept from the object and the table on the way to a pre-grasp pose
     planner_iters: int = 1500
     arm_speed: float = 1.0  # rad/s along planned joint paths

@@ -21,6 +21,10 @@ import numpy as np
 from vmao_data.control.linalg import axis_rotation, matmul, norm
 
 APPROACH_STEP = math.pi / 6  # spacing of approach directions about the closing axis
+# A downward approach whose fingertips would meet the table is raised straight up, not pushed back
+# along the approach: pushed back, a tilted approach also slides along the part (1.4 cm at 60 degrees
+# on a plier handle lying on the table), off the end of a handle pinched near its end.
+LIFT_STRAIGHT_UP = True
 FINGER_HALF_WIDTH = 0.008  # m, half a fingertip's extent along the approach's tilt (both grippers)
 
 
@@ -42,8 +46,8 @@ class ContactTuple:
 
 
 def grasp_candidates(finger1: np.ndarray, finger2: np.ndarray, pad_offset: float, table_z: float | None,
-                     tip_reach: float, clearance: float = 0.002, inward: np.ndarray | None = None
-                     ) -> list[np.ndarray]:
+                     tip_reach: float, clearance: float = 0.002, inward: np.ndarray | None = None,
+                     offset: float = 0.0, tip_points: np.ndarray | None = None) -> list[np.ndarray]:
     """Grip-site poses [4, 4] for finger contact points [3] (world), one per approach direction.
 
     ``pad_offset``: distance from the grip site back to the pad centre along the approach axis;
@@ -53,6 +57,9 @@ def grasp_candidates(finger1: np.ndarray, finger2: np.ndarray, pad_offset: float
     ``inward`` [3]: from the contacts towards the part's centre; the approach along it (and 15 deg
     either side) comes first — the fingers slide onto an edge in the plane of a thin part (a
     laptop's base front, a screen's top), where the 30-degree grid may pass through the part.
+    ``tip_points`` [M, 3]: the fingers' corners in the grip-site frame (``arms.finger_points``);
+    given, the lowest of them clears the table (else ``tip_reach`` and ``FINGER_HALF_WIDTH``
+    estimate it, which misses the lower finger of a closing axis that is not level).
     """
     finger1, finger2 = np.asarray(finger1, float), np.asarray(finger2, float)
     x = finger2 - finger1
@@ -67,8 +74,8 @@ def grasp_candidates(finger1: np.ndarray, finger2: np.ndarray, pad_offset: float
     z0 = z0 / norm(z0)
     mid = (finger1 + finger2) / 2
     out = []
-    angles = [k * APPROACH_STEP for k in range(int(round(2 * math.pi / APPROACH_STEP)))]
-    if inward is not None:
+    angles = [offset + k * APPROACH_STEP for k in range(int(round(2 * math.pi / APPROACH_STEP)))]
+    if inward is not None and offset == 0.0:
         w = np.asarray(inward, float) - (np.asarray(inward, float) * x).sum() * x
         if norm(w) > 1e-6:
             w = w / norm(w)
@@ -84,10 +91,16 @@ def grasp_candidates(finger1: np.ndarray, finger2: np.ndarray, pad_offset: float
         if table_z is not None and z[2] < -0.2:
             # A downward approach: push back along it until the fingertips clear the table top (the
             # tips' corners reach ~FINGER_HALF_WIDTH further down when the approach is tilted).
-            tip_z = T[2, 3] + z[2] * tip_reach - FINGER_HALF_WIDTH * np.sqrt(max(1.0 - z[2] ** 2, 0.0))
+            if tip_points is None:
+                tip_z = T[2, 3] + z[2] * tip_reach - FINGER_HALF_WIDTH * np.sqrt(max(1.0 - z[2] ** 2, 0.0))
+            else:  # the fingers' lowest corner, exactly: it also sinks when the closing axis tilts
+                tip_z = T[2, 3] + float((tip_points * T[2, :3]).sum(1).min())
             low = table_z + clearance
             if tip_z < low:
-                T[:3, 3] -= z * (low - tip_z) / -z[2]
+                if LIFT_STRAIGHT_UP:
+                    T[2, 3] += low - tip_z
+                else:
+                    T[:3, 3] -= z * (low - tip_z) / -z[2]
         out.append(T)
     return out
 

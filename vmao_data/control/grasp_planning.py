@@ -19,12 +19,13 @@ close in on the part.
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 
 import mujoco
 import numpy as np
 
-from vmao_data.control.arms import hand_geoms, open_for
+from vmao_data.control.arms import finger_points, hand_geoms, open_for
 from vmao_data.control.config import EpisodeFailure
 from vmao_data.control.grasp import ContactTuple, grasp_candidates, pregrasp, rank_candidates
 from vmao_data.control.kinematics import LIMIT_ZONE, ik_path, solve_ik
@@ -47,6 +48,10 @@ LIMIT_PENALTY = 1.0
 PATH_PENALTY = 2.0
 PATH_CHECK_POINTS = 8
 PATH_RESIDUAL = 0.01
+# A group of several arms with no compatible choice among the grasp poses of the approach grid
+# (``grasp.APPROACH_STEP``) tries again with the approaches turned this much (rad) about the
+# closing axis added; 0: no second try.
+REFINE_OFFSET = math.pi / 12
 
 
 @dataclasses.dataclass(eq=False)  # options are compared by identity (they hold arrays)
@@ -141,8 +146,10 @@ class GraspPlanner:
         return None if len(i) == 0 else (int(g[i[0], 0]), int(g[i[0], 1]))
 
     def _pair_hit(self, a: int, qa: np.ndarray, ga: np.ndarray, b: int, qb: np.ndarray, gb: np.ndarray,
-                  hands_only: bool = False) -> bool:
-        """Whether arm a at qa and arm b at qb come within ``arm_clearance`` of each other."""
+                  hands_only: bool = False, holding: bool = False) -> bool:
+        """Whether arm a at qa and arm b at qb come within ``arm_clearance`` of each other;
+        ``holding``: both hands on their parts (at the grasp, on the move to the goal), where the
+        hands themselves need only ``hand_clearance`` between them."""
         self._place({a: qa, b: qb}, {a: ga, b: gb})
         if self._failed:
             return True
@@ -154,7 +161,12 @@ class GraspPlanner:
         if hands_only:
             hands = np.concatenate([self.hand_geoms[a], self.hand_geoms[b]])
             pair &= np.isin(g[:, 0], hands) & np.isin(g[:, 1], hands)
-        return bool((pair & (dist < self.sim.cfg.arm_clearance)).any())
+        cfg = self.sim.cfg
+        limit = np.full(len(g), cfg.arm_clearance)
+        if holding:
+            hands = np.concatenate([self.hand_geoms[a], self.hand_geoms[b]])
+            limit[np.isin(g[:, 0], hands) & np.isin(g[:, 1], hands)] = min(cfg.hand_clearance, cfg.arm_clearance)
+        return bool((pair & (dist < limit)).any())
 
     def compatible(self, x: GraspOption, y: GraspOption) -> bool:
         """Two options of different arms clear each other approaching together (unless one arm holds
@@ -163,7 +175,7 @@ class GraspPlanner:
             for s in (0.0, 0.5, 1.0):
                 qx = (1 - s) * x.q_pre + s * x.q_grasp
                 qy = (1 - s) * y.q_pre + s * y.q_grasp
-                if self._pair_hit(x.arm, qx, x.grip, y.arm, qy, y.grip):
+                if self._pair_hit(x.arm, qx, x.grip, y.arm, qy, y.grip, holding=s == 1.0):
                     return False
         if x.q_final is not None and y.q_final is not None:  # the arms follow these postures (moving)
             # half way and at the goal: the move takes the arms from their grasps to their goal
@@ -171,14 +183,17 @@ class GraspPlanner:
             for s in (0.5, 1.0):
                 qx = (1 - s) * x.q_grasp + s * x.q_final
                 qy = (1 - s) * y.q_grasp + s * y.q_final
-                if self._pair_hit(x.arm, qx, x.grip, y.arm, qy, y.grip):
+                if self._pair_hit(x.arm, qx, x.grip, y.arm, qy, y.grip, holding=True):
                     return False
         return True
 
     # --- options ------------------------------------------------------------------------------
-    def options(self, k: int, contact: ContactTuple, blocked: dict[str, int]) -> tuple[list[GraspOption], int]:
+    def options(self, k: int, contact: ContactTuple, blocked: dict[str, int],
+                offset: float = 0.0) -> tuple[list[GraspOption], int]:
         """(statically free options of arm k for ``contact``, best first; number of grasp poses with
-        an IK solution). ``blocked`` counts why the others were refused (for the failure detail)."""
+        an IK solution). ``blocked`` counts why the others were refused (for the failure detail).
+        ``offset``: turn the approach directions by this much about the closing axis (the
+        in-between approaches of :meth:`refined`)."""
         sim, cfg = self.sim, self.sim.cfg
         a = sim.arms[k]
         part_pose = self.part_pose(contact.part)
@@ -187,11 +202,12 @@ class GraspPlanner:
         on_table = False if self.predicted else sim.part_on_table(contact.part)
         now = contact.world(sim.part_poses()[contact.part])  # the part's centre, from its contacts
         inward = sim.hull_vertices([contact.part]).mean(axis=0) - (now[0] + now[1]) / 2
+        grip = open_for(a, norm(f2 - f1), cfg.open_margin)
+        tips = finger_points(sim.m, self.kd, a, grip) if on_table else None
         cands = grasp_candidates(f1, f2, a.pad_offset, sim.scene.table_top_z if on_table else None, a.tip_reach,
-                                 cfg.table_clearance, inward)
+                                 cfg.table_clearance, inward, offset, tips)
         shoulder = a.base_pos + np.array([0.0, 0.0, SHOULDER_HEIGHT])
         scored = rank_candidates(cands, shoulder, on_table)
-        grip = open_for(a, norm(f2 - f1), cfg.open_margin)
         q_now = self.base[a.qpos].copy()
         out, reachable = [], 0
         for score, T in scored:
@@ -221,6 +237,17 @@ class GraspPlanner:
             reachable += any_ik
             out += found
         return out, reachable
+
+    def refined(self, group: list[int], contacts: list[ContactTuple], opts: dict[int, list[GraspOption]],
+                blocked: dict[int, dict[str, int]] | None = None) -> dict[int, list[GraspOption]]:
+        """``opts`` with the approaches half way between the grid's (``REFINE_OFFSET``) added, for a
+        group of several arms that found no compatible choice on the grid: two hands on neighbouring
+        plier handles clear each other only at some tilts about their closing axes."""
+        out = {}
+        for k in group:
+            extra = self.options(k, contacts[k], {} if blocked is None else blocked[k], REFINE_OFFSET)[0]
+            out[k] = sorted(opts[k] + extra, key=lambda o: -o.score)
+        return out
 
     def _move_penalty(self, k: int, T: np.ndarray, final: np.ndarray, q_grasp: np.ndarray,
                       q_final: np.ndarray) -> float:
@@ -295,9 +322,12 @@ class GraspPlanner:
             if h.q_final is not None:
                 sim.final_posture[h.arm] = h.q_final
         future = self._look_ahead(group, contacts, upcoming)
-        tries = 0
+        tries, refined = 0, False
         while True:
             combo = self._choose(group, opts, held, future)
+            if combo is None and len(group) > 1 and REFINE_OFFSET and not refined:
+                opts, refined = self.refined(group, contacts, opts, blocked), True
+                combo = self._choose(group, opts, held, future)
             if combo is None:
                 raise EpisodeFailure("no_path", f"arms {', '.join(f'arm{k}' for k in group)}: no compatible "
                                      "grasps (the hands would meet on the way in or at the goal)")
@@ -341,6 +371,16 @@ class GraspPlanner:
                     cache[key] = self.options(j, c, {})[0]
                 if not cache[key]:
                     return False
+        if self._choose(group, opts, [], future, require_future=True) is not None:
+            return True
+        if len(group) < 2 or not REFINE_OFFSET:
+            return False
+        for k in group:
+            c = contacts[k]
+            key = (k, c.part, tuple(np.round(c.finger1, 6)), tuple(np.round(c.finger2, 6)), REFINE_OFFSET)
+            if key not in cache:
+                cache[key] = self.options(k, c, {}, REFINE_OFFSET)[0]
+            opts[k] = sorted(opts[k] + cache[key], key=lambda o: -o.score)
         return self._choose(group, opts, [], future, require_future=True) is not None
 
     def _held_option(self, j: int) -> GraspOption:
