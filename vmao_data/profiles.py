@@ -52,6 +52,7 @@ class Placement:
     open_fraction: tuple[float, float] = (0.0, 1.0)  # of each joint range, counted from its closed end
     joint_margin: float = 0.0  # fraction of the range kept away from both limits
     part_gap: float = 0.0  # m kept between different parts' grasp regions (table plane); 0: not checked
+    goal_same_side: bool = False  # the goal's joint values keep the initial ones' signs (parts keep their order)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,8 +88,11 @@ PAPER = TaskProfile(
     placement={
         "*": Placement(),
         "Laptop": Placement(yaw=(-7.5 * DEG, 7.5 * DEG), overhang=(0.03, 0.05), open_fraction=(0.5, 1.0)),
-        # Sticks on one axis: random angles, but not lying across each other where they are grasped.
-        "Sticks": Placement(part_gap=0.04),
+        # Sticks on one axis: random angles, but not lying across each other where they are grasped;
+        # the goal keeps each stick on its side of the one below: a stick held from above cannot pass
+        # over the stick under it (the fingers reach 1.6-2.1 cm below the pads, the sticks are stacked
+        # 0.9 mm apart), so a goal across it has no grasp that reaches it.
+        "Sticks": Placement(part_gap=0.04, goal_same_side=True),
     },
     goal=Goal(),
     setback={"Laptop": 0.25},

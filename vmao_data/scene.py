@@ -813,14 +813,20 @@ class TaskPlacement:
         turn[:2, 3] = np.array([front, y]) - matmul(turn[:2, :2], np.array([front, y]))
         return matmul(turn, T)
 
-    def _joints_resting(self, rng: np.random.Generator, T: np.ndarray, resting: bool = True) -> np.ndarray:
+    def _joints_resting(self, rng: np.random.Generator, T: np.ndarray, resting: bool = True,
+                        side: np.ndarray | None = None) -> np.ndarray:
         """Joint values drawn (up to 100 times) until, with ``resting``, no other part reaches below
         the root part, so the root lies flat on the table (a laptop screen folded below the base
         would tip it), and the parts' grasp regions keep ``part_gap`` apart where the profile asks
-        (three sticks on one axis lying across each other leave the lower one nowhere to be pinched)."""
+        (three sticks on one axis lying across each other leave the lower one nowhere to be pinched).
+        ``side`` [J]: joint values whose signs the drawn ones keep (``Placement.goal_same_side``)."""
         joints = self.closed + 0.5 * (self.opened - self.closed)
         for _ in range(100):
             q = self.joints(rng)
+            if side is not None:  # a joint on the other side is mirrored through zero (uniform stays uniform)
+                q = np.where(np.sign(q) == np.sign(side), q, -q)
+                if np.any(q < np.minimum(self.closed, self.opened)) or np.any(q > np.maximum(self.closed, self.opened)):
+                    continue
             self.kin.forward(T, q)
             if resting:
                 low_all, low_root = self.kin.lowest()
@@ -858,17 +864,18 @@ class TaskPlacement:
         g = self.goal
         T0 = initial.object_pose
         T = np.eye(4)
+        side = initial.joints if self.placement.goal_same_side else None
         if not g.lifted:
             yaw = math.atan2(T0[1, 0], T0[0, 0]) + rng.uniform(-g.yaw, g.yaw)
             T[:3, :3] = _rot_z(yaw)
-            joints = self._joints_resting(rng, T)
+            joints = self._joints_resting(rng, T, side=side)
             T[0, 3] = float(np.clip(T0[0, 3] + rng.uniform(-g.shift, g.shift), *self.placement.x))
             T[1, 3] = float(np.clip(T0[1, 3] + rng.uniform(-g.shift, g.shift), *self.placement.y))
             self.kin.forward(T, joints)
             T[2, 3] = self.top - self.kin.lowest()[0]
             return self.kin.configuration(T, joints)
         dyaw = math.atan2(T0[1, 0], T0[0, 0]) - self.yaw0
-        joints = self._joints_resting(rng, T0, resting=False)
+        joints = self._joints_resting(rng, T0, resting=False, side=side)
         x, y = self._planar(rng, dyaw, joints)[:2, 3]
         axis = rng.normal(size=3)
         axis /= norm(axis)

@@ -213,6 +213,21 @@ def test_three_sticks_do_not_lie_across_each_other(panda3):
         assert s._placement._region_gap() >= 0.04
 
 
+def test_three_sticks_goals_keep_each_stick_on_its_side(catalog_assets):
+    """Paper profile, ``Placement.goal_same_side``: the goal's joints keep the signs of the initial
+    ones (a held stick cannot pass over the stick below it), and still differ from them."""
+    from vmao_data.scene import SceneTemplate
+
+    template = SceneTemplate(SceneConfig(asset="three_sticks", assets_dir=catalog_assets, robot="sawyer", n_arms=3))
+    moved = []
+    for seed in range(12):
+        s = template.place(seed)
+        q0, q1 = s.initial.joints, s.goal.joints
+        assert np.all(np.sign(q0) == np.sign(q1)) and np.all(q0 != 0)
+        moved.append(np.abs(q1 - q0).max())
+    assert np.median(moved) > np.radians(5)
+
+
 def test_goal_ghost_is_translucent_static_and_collision_free(sawyer2):
     s, d = sawyer2, sawyer2.data
     m = s.model
