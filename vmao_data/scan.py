@@ -34,7 +34,7 @@ from scipy.spatial import cKDTree
 from vmao_data.errors import VmaoError
 from vmao_data.manifest import save_npz
 from vmao_data.numerics import matvec, transform_points
-from vmao_data.rendering import RGBDRenderer, backproject_pixels, cam_to_world, invert
+from vmao_data.rendering import RGBDRenderer, backproject_pixels, cam_to_world, invert, project
 from vmao_data.scene import Scene
 
 SCAN_FORMAT = 1
@@ -241,7 +241,7 @@ def crop_window(lo: np.ndarray, hi: np.ndarray, world_to_cam: np.ndarray, K: np.
     cam = transform_points(world_to_cam, corners)  # [8, 3]
     if np.any(cam[:, 2] <= 1e-6):
         return (0, 0, width, height)
-    uv = cam[:, :2] / cam[:, 2:3] * K[[0, 1], [0, 1]] + K[[0, 1], [2, 2]]  # pinhole, no skew
+    uv = project(cam, K)  # [8, 2]
     u0, v0 = np.floor(uv.min(0)).astype(int) - 1
     u1, v1 = np.ceil(uv.max(0)).astype(int) + 2  # exclusive
     u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1, width), min(v1, height)

@@ -41,7 +41,6 @@ class Arm:
     finger_joints_qpos: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, int))  # [G]
     finger_joints_dof: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, int))  # [G]
     pad_offset: float = 0.0  # m from the grip site back to the pads' centre, along the approach axis
-    tip_reach: float = 0.0  # m the finger geoms reach beyond the grip site along the approach axis
     opening: tuple[float, float] = (0.0, 0.08)  # pad separation (m) fully closed, fully open
     speed_scale: np.ndarray = dataclasses.field(default_factory=lambda: np.ones(7))  # [7] of the arm speed, per joint
 
@@ -70,7 +69,6 @@ def control_arms(scene) -> list[Arm]:
             geoms=geoms, home=np.asarray(a.init_qpos), base_pos=np.asarray(a.base_pos, float),
             finger_joints_qpos=m.jnt_qposadr[fj].copy(), finger_joints_dof=m.jnt_dofadr[fj].copy())
         arm.pad_offset = _pad_offset(m, d, arm)
-        arm.tip_reach = _tip_reach(m, d, arm)
         arm.opening = _opening_range(m, d, arm)
         arm.speed_scale = np.minimum(1.0, m.actuator_ctrlrange[arm.actuators, 1] / FULL_SPEED_TORQUE)
         out.append(arm)
@@ -110,19 +108,6 @@ def _pad_offset(m: mujoco.MjModel, d: mujoco.MjData, arm: Arm) -> float:
     pads = [g for g in fingers if "pad" in m.geom(g).name] or list(fingers)
     R, p = _site_frame(d, arm)
     return float(-np.mean([((d.geom_xpos[g] - p) * R[:, 2]).sum() for g in pads]))
-
-
-def _tip_reach(m: mujoco.MjModel, d: mujoco.MjData, arm: Arm) -> float:
-    R, p = _site_frame(d, arm)
-    reach = 0.0
-    signs = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], float)
-    for g in np.concatenate(arm.finger_geoms):
-        c, h = m.geom_aabb[g, :3], m.geom_aabb[g, 3:]
-        corners = c + h * signs  # [8, 3] in the geom frame
-        G = d.geom_xmat[g].reshape(3, 3)
-        world = (corners[:, None, :] * G[None, :, :]).sum(-1) + d.geom_xpos[g]
-        reach = max(reach, float(((world - p) * R[:, 2]).sum(-1).max()))
-    return reach
 
 
 def _opening_range(m: mujoco.MjModel, d: mujoco.MjData, arm: Arm) -> tuple[float, float]:

@@ -21,11 +21,6 @@ import numpy as np
 from vmao_data.control.linalg import axis_rotation, matmul, norm
 
 APPROACH_STEP = math.pi / 6  # spacing of approach directions about the closing axis
-# A downward approach whose fingertips would meet the table is raised straight up, not pushed back
-# along the approach: pushed back, a tilted approach also slides along the part (1.4 cm at 60 degrees
-# on a plier handle lying on the table), off the end of a handle pinched near its end.
-LIFT_STRAIGHT_UP = True
-FINGER_HALF_WIDTH = 0.008  # m, half a fingertip's extent along the approach's tilt (both grippers)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,21 +41,23 @@ class ContactTuple:
 
 
 def grasp_candidates(finger1: np.ndarray, finger2: np.ndarray, pad_offset: float, table_z: float | None,
-                     tip_reach: float, clearance: float = 0.002, inward: np.ndarray | None = None,
-                     offset: float = 0.0, tip_points: np.ndarray | None = None) -> list[np.ndarray]:
+                     tip_points: np.ndarray | None, clearance: float = 0.002, inward: np.ndarray | None = None,
+                     offset: float = 0.0) -> list[np.ndarray]:
     """Grip-site poses [4, 4] for finger contact points [3] (world), one per approach direction.
 
     ``pad_offset``: distance from the grip site back to the pad centre along the approach axis;
-    ``tip_reach``: how far the fingers reach beyond the site; ``table_z``: the table top when the
-    part rests on it (approaches from below the table plane are left out, and a downward approach
-    is pushed back until the fingertips clear the top by ``clearance``), None once it is lifted.
+    ``table_z``: the table top when the part rests on it, None once it is lifted. On the table,
+    approaches from below the table plane are left out, and a downward approach is raised straight
+    up until the lowest of ``tip_points`` [M, 3] (the fingers in the grip-site frame,
+    ``arms.finger_points``) clears the top by ``clearance``. Straight up, not back along the
+    approach: pushed back, a tilted approach also slides along the part (1.4 cm at 60 degrees on a
+    plier handle lying on the table), off the end of a handle pinched near its end.
     ``inward`` [3]: from the contacts towards the part's centre; the approach along it (and 15 deg
     either side) comes first — the fingers slide onto an edge in the plane of a thin part (a
     laptop's base front, a screen's top), where the 30-degree grid may pass through the part.
-    ``tip_points`` [M, 3]: the fingers' corners in the grip-site frame (``arms.finger_points``);
-    given, the lowest of them clears the table (else ``tip_reach`` and ``FINGER_HALF_WIDTH``
-    estimate it, which misses the lower finger of a closing axis that is not level).
     """
+    if table_z is not None and tip_points is None:
+        raise ValueError("grasp candidates on the table need the fingers' points (arms.finger_points)")
     finger1, finger2 = np.asarray(finger1, float), np.asarray(finger2, float)
     x = finger2 - finger1
     width = norm(x)
@@ -88,19 +85,11 @@ def grasp_candidates(finger1: np.ndarray, finger2: np.ndarray, pad_offset: float
         T = np.eye(4)
         T[:3, :3] = np.column_stack([x, np.cross(z, x), z])
         T[:3, 3] = mid + z * pad_offset
-        if table_z is not None and z[2] < -0.2:
-            # A downward approach: push back along it until the fingertips clear the table top (the
-            # tips' corners reach ~FINGER_HALF_WIDTH further down when the approach is tilted).
-            if tip_points is None:
-                tip_z = T[2, 3] + z[2] * tip_reach - FINGER_HALF_WIDTH * np.sqrt(max(1.0 - z[2] ** 2, 0.0))
-            else:  # the fingers' lowest corner, exactly: it also sinks when the closing axis tilts
-                tip_z = T[2, 3] + float((tip_points * T[2, :3]).sum(1).min())
+        if table_z is not None and z[2] < -0.2:  # downward: the fingers' lowest point clears the top
+            tip_z = T[2, 3] + float((tip_points * T[2, :3]).sum(1).min())  # also sinks when x tilts
             low = table_z + clearance
             if tip_z < low:
-                if LIFT_STRAIGHT_UP:
-                    T[2, 3] += low - tip_z
-                else:
-                    T[:3, 3] -= z * (low - tip_z) / -z[2]
+                T[2, 3] += low - tip_z
         out.append(T)
     return out
 

@@ -204,8 +204,8 @@ class GraspPlanner:
         inward = sim.hull_vertices([contact.part]).mean(axis=0) - (now[0] + now[1]) / 2
         grip = open_for(a, norm(f2 - f1), cfg.open_margin)
         tips = finger_points(sim.m, self.kd, a, grip) if on_table else None
-        cands = grasp_candidates(f1, f2, a.pad_offset, sim.scene.table_top_z if on_table else None, a.tip_reach,
-                                 cfg.table_clearance, inward, offset, tips)
+        cands = grasp_candidates(f1, f2, a.pad_offset, sim.scene.table_top_z if on_table else None, tips,
+                                 cfg.table_clearance, inward, offset)
         shoulder = a.base_pos + np.array([0.0, 0.0, SHOULDER_HEIGHT])
         scored = rank_candidates(cands, shoulder, on_table)
         q_now = self.base[a.qpos].copy()
