@@ -57,13 +57,14 @@ BASE_X_OFFSET = 0.16  # robosuite: base at -(0.16 + table_length / 2) for the "t
 # A laptop carried by two pinches (base front, screen) puts ~16 N of its weight on the screen
 # grasp's friction, and the arms' tracking lag adds internal forces on top: squeezing with 20 N per
 # finger (kp 3000), the screen slid out of Panda's fingers in 6 of 10 sequential laptop_c episodes
-# (1 of 10 succeeded; 5 of 10 at 40 N; 11778: 10 of 10). GRIP_FORCE per finger is set to 40 N,
-# for both grippers (one value, so that the robots compare on their arms, not their hands): below
-# the Franka Hand's rated 70 N continuous grasping force; we found no rated figure for the Rethink
-# electric gripper. With this gain the squeeze reaches it once the fingers stop 4 mm short of their
-# target, whatever the width (a 5 mm-per-finger pinch of a 1 cm lid is at the limit).
+# (1 of 10 succeeded; 5 of 10 at 40 N; 11778: 10 of 10). On the paper profile, 20 seeds, 40 N still
+# left Panda / laptop_c / sequential at 12 of 20 (six slips of the screen), 50 N and 60 N at 17.
+# GRIP_FORCE per finger is set to 60 N, for both grippers (one value, so that the robots compare on
+# their arms, not their hands): below the Franka Hand's rated 70 N continuous grasping force; we
+# found no rated figure for the Rethink electric gripper. With this gain the squeeze reaches it once
+# the fingers stop 6 mm short of their target; a 1 cm lid, 5 mm per finger, is squeezed with 50 N.
 GRIPPER_KP = 10000.0
-GRIP_FORCE = 40.0  # N per finger (actuator force limit)
+GRIP_FORCE = 60.0  # N per finger (actuator force limit)
 FINGER_COUPLING = (20000.0, 100.0)  # N/m, N s/m on the fingers' common motion (see _couple_fingers)
 CAMERA_ARC = math.radians(200.0)  # the scan cameras spread over this arc, facing the arms
 INITIAL_TURN = 0.6  # rad the arms' base joints start turned out from robosuite's neutral pose

@@ -36,7 +36,9 @@ class EpisodeConfig:
     open_margin: float = 0.03  # m the fingers open beyond the contact width for the approach
     lift_height: float = 0.04  # m the root part is lifted off the table before it moves
     move_speed: float = 0.10  # m/s of the root part along the move path
-    rot_speed: float = 1.0  # rad/s, joints and root rotation
+    # rad/s, joints and root rotation. At 1.0 a plier's 45-degree joint change took 0.8 s, and the
+    # handles slid out of Sawyer's pinches in 3 of 20 sequential 100182 episodes; 0.5: 1 of 20.
+    rot_speed: float = 0.5
     hold_seconds: float = 0.6
     max_sim_seconds: float = 40.0
     slip_tolerance: float = 0.02  # m of drift between a gripper and its part
