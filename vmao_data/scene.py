@@ -432,8 +432,11 @@ class _Setup:
         """The initial and goal configurations of ``seed``, the goal ghost poses and the cameras."""
         cfg = self.cfg
         rng = np.random.default_rng(seed)
-        initial = self.placement.initial(rng)
-        goal = self.placement.goal_config(rng, initial)
+        try:
+            initial = self.placement.initial(rng)
+            goal = self.placement.goal_config(rng, initial)
+        except SceneError as e:
+            raise SceneError(f"seed {seed}: {e}") from None
         ghosts = tuple((f"goal/{p['name']}", T[:3, 3].copy(), _quat(T[:3, :3]))
                        for p, T in zip(self.info["parts"], goal.part_poses))
         # Scan cameras on an arc around the object, looking at its centre, on the side away from the
@@ -766,6 +769,11 @@ def _arm(model: mujoco.MjModel, i: int, cfg: SceneConfig, robot, gripper) -> Arm
 # placement
 
 
+# Joint draws per configuration before a scene is refused. 100 (with a mid-range fallback that
+# checked nothing) left one of 120 three-stick scenes with its sticks' grasp regions too close.
+JOINT_DRAWS = 2000
+
+
 class TaskPlacement:
     """The profile's placement and goal rules bound to one asset (task orientation, closed joint
     ends, the root part's front): draws initial and goal configurations resting on or above the table."""
@@ -816,13 +824,13 @@ class TaskPlacement:
 
     def _joints_resting(self, rng: np.random.Generator, T: np.ndarray, resting: bool = True,
                         side: np.ndarray | None = None) -> np.ndarray:
-        """Joint values drawn (up to 100 times) until, with ``resting``, no other part reaches below
-        the root part, so the root lies flat on the table (a laptop screen folded below the base
-        would tip it), and the parts' grasp regions keep ``part_gap`` apart where the profile asks
-        (three sticks on one axis lying across each other leave the lower one nowhere to be pinched).
-        ``side`` [J]: joint values whose signs the drawn ones keep (``Placement.goal_same_side``)."""
-        joints = self.closed + 0.5 * (self.opened - self.closed)
-        for _ in range(100):
+        """Joint values drawn (up to ``JOINT_DRAWS`` times) until, with ``resting``, no other part
+        reaches below the root part, so the root lies flat on the table (a laptop screen folded below
+        the base would tip it), and the parts' grasp regions keep ``part_gap`` apart where the
+        profile asks (three sticks on one axis lying across each other leave the lower one nowhere
+        to be pinched). ``side`` [J]: joint values whose signs the drawn ones keep
+        (``Placement.goal_same_side``). No draw that meets the rules is a :class:`SceneError`."""
+        for _ in range(JOINT_DRAWS):
             q = self.joints(rng)
             if side is not None:  # a joint on the other side is mirrored through zero (uniform stays uniform)
                 q = np.where(np.sign(q) == np.sign(side), q, -q)
@@ -836,7 +844,10 @@ class TaskPlacement:
             if self.placement.part_gap and self._region_gap() < self.placement.part_gap:
                 continue
             return q
-        return joints
+        raise SceneError(f"asset {self.info['name']!r}, profile {self.cfg.profile!r}: no joint "
+                         f"values in {JOINT_DRAWS} draws that rest the root part on the table"
+                         + (f" with the grasp regions {self.placement.part_gap} m apart" if self.placement.part_gap
+                            else ""))
 
     def _region_gap(self) -> float:
         """Smallest table-plane distance between the grasp regions of two parts, after ``forward``."""

@@ -228,6 +228,20 @@ def test_three_sticks_goals_keep_each_stick_on_its_side(catalog_assets):
     assert np.median(moved) > np.radians(5)
 
 
+def test_placement_without_valid_joints_is_refused(catalog_assets, monkeypatch):
+    """Joint draws that never meet the profile's rules (here: grasp regions always touching) end in a
+    SceneError naming the asset, profile and seed, not in an unchecked configuration."""
+    import vmao_data.scene as scene_mod
+    from vmao_data.scene import SceneError, SceneTemplate, TaskPlacement
+
+    template = SceneTemplate(SceneConfig(asset="three_sticks", assets_dir=catalog_assets, robot="sawyer", n_arms=3))
+    monkeypatch.setattr(scene_mod, "JOINT_DRAWS", 5)
+    monkeypatch.setattr(TaskPlacement, "_region_gap", lambda self: 0.0)
+    with pytest.raises(SceneError, match=r"seed 3: asset 'three_sticks', profile 'paper': no joint values in 5 "
+                                         r"draws .* grasp regions 0\.\d+ m apart"):
+        template.place(3)
+
+
 def test_goal_ghost_is_translucent_static_and_collision_free(sawyer2):
     s, d = sawyer2, sawyer2.data
     m = s.model
