@@ -8,8 +8,15 @@
    object's xy bounding box ± ``crop_margin``, from just below the table top to ``crop_height``
    above it); a pixel's part is its geom's part (``Scene.geom_part``, -1 for table, robots, ...);
 3. merge the object-mesh points: the canonical part clouds of ``points.npz`` moved by the current
-   part poses ("to ensure the object contact point is present in the point cloud");
+   part poses ("to ensure the object contact point is present in the point cloud") — the true
+   poses, or, given ``mesh_poses``, the poses it returns for the camera points alone (an estimate:
+   a scan for a controller that must not see the truth);
 4. farthest point sampling (``fpsample``) down to ``n_points`` for uniform density.
+
+``ScanConfig.depth_noise`` (m): Gaussian noise on every rendered depth before back-projection, seeded
+by the scene's seed, ``noise_seed``, the simulated time and the camera; 0 (default) leaves the
+scan bit for bit as without it. :func:`model_labels` labels points by part and affordance from part
+models placed at given (estimated) poses, without the renderer's segmentation.
 
 Per point: ``xyz [N, 3] f4`` (world, metres), ``rgb [N, 3] u1``, ``part [N] i2`` (asset part index,
 -1 background), ``affordance [N] bool`` (object-mesh points: from ``points.npz``; camera points: that
@@ -25,6 +32,7 @@ import os
 import tempfile
 import time
 from pathlib import Path
+from typing import Callable
 
 import fpsample
 import mujoco
@@ -60,6 +68,12 @@ class ScanConfig:
     merge_mesh_points: bool = True
     fps_bucket_height: int = 7  # fpsample's kd-tree height (bucket size 2**h)
     keep_images: bool = False  # keep the rendered frames on the Scan (for Rerun)
+    depth_noise: float = 0.0  # m, standard deviation of Gaussian noise on each depth pixel (0: none)
+    noise_seed: int = 0  # with the scene's seed, the simulated time and the camera: the noise's seed
+
+    def __post_init__(self):
+        if not (self.depth_noise >= 0.0 and np.isfinite(self.depth_noise)):
+            raise ScanError(f"depth_noise must be a finite standard deviation >= 0 (metres), got {self.depth_noise}")
 
 
 @dataclasses.dataclass
@@ -84,6 +98,7 @@ class Scan:
     timings: dict = dataclasses.field(default_factory=dict)  # seconds: render, fuse, sample
     frames: list | None = None  # [C] rendering.Frame
     part_images: list | None = None  # [C] [H, W] i2 part index per pixel, -1 elsewhere
+    mesh_poses: np.ndarray | None = None  # [P, 4, 4] where the object-mesh points were merged, when not the truth
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {"xyz": self.xyz, "rgb": self.rgb, "part": self.part, "affordance": self.affordance,
@@ -150,9 +165,13 @@ class CanonicalCloud:
 
 
 def scan_scene(scene: Scene, cfg: ScanConfig = ScanConfig(), data: mujoco.MjData | None = None,
-               renderer: RGBDRenderer | None = None) -> Scan:
+               renderer: RGBDRenderer | None = None, mesh_poses: Callable[[Scan], np.ndarray] | None = None
+               ) -> Scan:
     """Scan ``data`` (default: the scene's initial state) with all of the scene's scan cameras.
-    Pass a ``renderer`` (same model and image size) to reuse its GL context across scans."""
+    Pass a ``renderer`` (same model and image size) to reuse its GL context across scans.
+    ``mesh_poses(camera_scan) -> [P, 4, 4]``: merge the object-mesh points at these poses, computed
+    from the camera points alone (``camera_scan``: no mesh points, farthest-point sampled to at most
+    ``n_points``), instead of at the true poses."""
     if cfg.n_points < 1:
         raise ScanError(f"n_points must be positive, got {cfg.n_points}")
     data = scene.data if data is None else data
@@ -162,13 +181,14 @@ def scan_scene(scene: Scene, cfg: ScanConfig = ScanConfig(), data: mujoco.MjData
     elif (renderer.width, renderer.height) != (cfg.width, cfg.height) or renderer.model is not scene.model:
         raise ScanError("renderer was made for another model or image size")
     try:
-        return _scan(scene, cfg, data, renderer)
+        return _scan(scene, cfg, data, renderer, mesh_poses)
     finally:
         if own:
             renderer.close()
 
 
-def _scan(scene: Scene, cfg: ScanConfig, data: mujoco.MjData, renderer: RGBDRenderer) -> Scan:
+def _scan(scene: Scene, cfg: ScanConfig, data: mujoco.MjData, renderer: RGBDRenderer,
+          mesh_poses: Callable[[Scan], np.ndarray] | None = None) -> Scan:
     t0 = time.perf_counter()
     cloud = CanonicalCloud.load(scene.asset)
     poses = scene.part_poses(data)
@@ -185,13 +205,17 @@ def _scan(scene: Scene, cfg: ScanConfig, data: mujoco.MjData, renderer: RGBDRend
     t1 = time.perf_counter()
 
     xyz, rgb, part = [], [], []
-    for f, K, c in zip(frames, Ks, cams):
+    for ci, (f, K, c) in enumerate(zip(frames, Ks, cams)):
         if f is None:
             continue
         v, u = np.nonzero(f.depth > 0)
         u0, v0 = f.window[:2]
+        depth = f.depth[v, u]
+        if cfg.depth_noise > 0:
+            rng = np.random.default_rng([int(scene.cfg.seed), cfg.noise_seed, int(round(float(data.time) * 1e6)), ci])
+            depth = np.maximum(depth + rng.normal(0.0, cfg.depth_noise, size=depth.shape).astype(depth.dtype), 1e-4)
         p = transform_points(cam_to_world(data, c).astype(np.float32),
-                             backproject_pixels(u + u0, v + v0, f.depth[v, u], K))
+                             backproject_pixels(u + u0, v + v0, depth, K))
         inside = np.all((p >= lo) & (p <= hi), axis=1)
         v, u = v[inside], u[inside]
         xyz.append(p[inside])
@@ -202,6 +226,19 @@ def _scan(scene: Scene, cfg: ScanConfig, data: mujoco.MjData, renderer: RGBDRend
     xyz, rgb, part = np.concatenate(xyz), np.concatenate(rgb), np.concatenate(part).astype(np.int16)
     affordance = _nearest_affordance(xyz, part, poses, cloud)
     from_mesh = np.zeros(len(xyz), bool)
+    merged_at = None
+    if cfg.merge_mesh_points and mesh_poses is not None:
+        k = min(cfg.n_points, len(xyz))
+        ci = np.asarray(fpsample.bucket_fps_kdline_sampling(xyz, k, h=cfg.fps_bucket_height, start_idx=0), np.int64)
+        camera_scan = Scan(xyz=np.ascontiguousarray(xyz[ci], np.float32), rgb=rgb[ci], part=part[ci],
+                           affordance=affordance[ci], from_mesh=from_mesh[ci], K=Ks, world_to_cam=w2c,
+                           camera_names=tuple(scene.camera_names), image_size=(cfg.width, cfg.height),
+                           crop=np.stack([lo, hi]), part_poses=poses, joints=scene.object_joints(data),
+                           asset=scene.asset["name"], part_names=scene.part_names, seed=scene.cfg.seed)
+        merged_at = np.asarray(mesh_poses(camera_scan), np.float64)
+        if merged_at.shape != poses.shape:
+            raise ScanError(f"mesh_poses returned shape {merged_at.shape}, expected {poses.shape}")
+        mesh_xyz = cloud.world(merged_at)
     if cfg.merge_mesh_points:
         xyz = np.concatenate([xyz, mesh_xyz])
         rgb = np.concatenate([rgb, cloud.rgb])
@@ -226,7 +263,7 @@ def _scan(scene: Scene, cfg: ScanConfig, data: mujoco.MjData, renderer: RGBDRend
                 asset=scene.asset["name"], part_names=scene.part_names, seed=scene.cfg.seed,
                 timings={"render": t1 - t0, "fuse": t2 - t1, "sample": t3 - t2, "total": t3 - t0,
                          "points_before_sampling": int(len(xyz))},
-                frames=shown,
+                frames=shown, mesh_poses=merged_at,
                 part_images=[np.where(f.geom >= 0, scene.geom_part[f.geom], -1).astype(np.int16) for f in shown]
                 if shown is not None else None)
 
@@ -248,6 +285,23 @@ def crop_window(lo: np.ndarray, hi: np.ndarray, world_to_cam: np.ndarray, K: np.
     if u1 <= u0 or v1 <= v0:
         return None
     return (int(u0), int(v0), int(u1 - u0), int(v1 - v0))
+
+
+def model_labels(xyz: np.ndarray, part_poses: np.ndarray, cloud: CanonicalCloud, within: float = 0.005
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """(part [N] i2, affordance [N] bool) of points [N, 3] from the part models placed at
+    ``part_poses`` [P, 4, 4] (e.g. estimated): each point takes the part of the nearest canonical
+    point (``points.npz``, moved by the poses) if that lies within ``within`` metres (else -1, not
+    on the object), and that point's affordance (the asset's affordance rule, evaluated on the
+    canonical points when the asset was built). No ground-truth segmentation is read."""
+    world = cloud.world(np.asarray(part_poses, np.float64)).astype(np.float64)
+    d, nn = cKDTree(world).query(np.asarray(xyz, np.float64), distance_upper_bound=within)
+    hit = np.isfinite(d)
+    part = np.full(len(xyz), -1, np.int16)
+    affordance = np.zeros(len(xyz), bool)
+    part[hit] = cloud.part[nn[hit]]
+    affordance[hit] = cloud.affordance[nn[hit]]
+    return part, affordance
 
 
 def _nearest_affordance(xyz: np.ndarray, part: np.ndarray, poses: np.ndarray, cloud: CanonicalCloud) -> np.ndarray:

@@ -10,7 +10,8 @@ from vmao_data.orders import ORDERS  # noqa: F401  (re-exported: the control sta
 
 CAUSES = ("success", "ik_failed", "no_path", "grasp_missed", "slipped", "arms_collided", "goal_not_reached",
           "diverged", "timeout", "perception_failed")
-# perception_failed: a scan taken mid-episode (before a later group, evaluation) gave no pose estimate
+# perception_failed: a scan taken mid-episode (evaluation: before a group, a move or a correction) gave
+# no pose estimate
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,3 +75,6 @@ class Outcome:
     events: list[tuple[float, str, str]] = dataclasses.field(default_factory=list)
     """(time s, phase, detail): the phases of the episode as they started (transit, approach, close,
     lift/move, correction, hold) and the failure, if any."""
+    perceptions: list[tuple[float, str, np.ndarray, np.ndarray]] = dataclasses.field(default_factory=list)
+    """(time s, reason, perceived object qpos [7 + J], true object qpos [7 + J]) per estimate the
+    controller made (empty with the oracle perception, which reads the simulation)."""

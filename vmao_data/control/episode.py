@@ -50,13 +50,15 @@ __all__ = ["CAUSES", "ORDERS", "EpisodeConfig", "Outcome", "grasp_groups", "run_
            "demo_contacts"]
 
 
-def goal_errors(sim: EpisodeSim) -> tuple[np.ndarray, np.ndarray]:
-    """([P, 2] position (m) and rotation (rad) error of each part, [J] |joint error|) against the goal."""
-    poses = sim.part_poses()
+def goal_errors(sim: EpisodeSim, perceived: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """([P, 2] position (m) and rotation (rad) error of each part, [J] |joint error|) against the goal:
+    of the simulated object (the outcome), or with ``perceived`` of the object as the controller
+    perceives it (whether to correct)."""
+    poses = sim.perceived_part_poses() if perceived else sim.true_part_poses()
     goal = sim.scene.goal
     pe = np.array([[norm(p[:3, 3] - g[:3, 3]), angle_between(p[:3, :3], g[:3, :3])]
                    for p, g in zip(poses, goal.part_poses)])
-    je = np.abs(sim.scene.object_joints(sim.d) - goal.joints)
+    je = np.abs((sim.perceived_joints() if perceived else sim.scene.object_joints(sim.d)) - goal.joints)
     return pe, je
 
 
@@ -69,7 +71,7 @@ def within_tolerance(sim: EpisodeSim, pe: np.ndarray, je: np.ndarray) -> bool:
 
 
 def run_episode(scene, contacts: list[ContactTuple], cfg: EpisodeConfig, observer=None,
-                before_group=None) -> Outcome:
+                before_group=None, perception=None) -> Outcome:
     """Run one manipulation episode; ``contacts[k]`` is arm k's grasp. Never raises for a failed
     manipulation: the failure and its cause are in the returned :class:`Outcome`. ``observer``:
     an object with ``on_period(sim)`` and ``on_event(time, phase, detail)`` (see ``sim``).
@@ -77,7 +79,11 @@ def run_episode(scene, contacts: list[ContactTuple], cfg: EpisodeConfig, observe
     ``before_group(sim, i, group)``: called before each later group ``i >= 1`` plans, with the
     earlier groups' parts lifted (paper 3.2: the i-th grasp is chosen on the scene it meets). It
     may scan ``sim.d`` (reading, not changing it) and return ``{arm: ContactTuple}`` to replace the
-    contacts of arms of ``group`` (each arm keeps its part), or None."""
+    contacts of arms of ``group`` (each arm keeps its part), or None.
+
+    ``perception`` (``control.perception``; default: the oracle, the simulator's truth): what the
+    controller knows of the object, estimated before each group plans, before each move and before
+    each corrective move; the outcome is measured on the simulated object either way."""
     if len(contacts) != len(scene.arms):
         raise ValueError(f"{len(contacts)} contact tuples for {len(scene.arms)} arms")
     parts = sorted(c.part for c in contacts)
@@ -86,20 +92,22 @@ def run_episode(scene, contacts: list[ContactTuple], cfg: EpisodeConfig, observe
     arm_of_part = {c.part: k for k, c in enumerate(contacts)}
     groups = [[arm_of_part[p] for p in g] for g in grasp_groups(cfg.order, len(scene.part_names))]
     t0 = time.perf_counter()
-    sim = EpisodeSim(scene, cfg, observer)
+    sim = EpisodeSim(scene, cfg, observer, perception)
     cause, detail, failure_contacts = "success", "", []
     try:
         sim.run_for(cfg.settle_seconds)
         for i, group in enumerate(groups):
             later = [k for g in groups[i + 1:] for k in g]
+            sim.perceive(f"group {i}")  # group 0: the settled scene; later: the earlier groups' parts lifted
             if i > 0 and before_group is not None:
                 contacts = _replaced(contacts, group, before_group(sim, i, list(group)))
             grasp_with_repositioning(sim, group, contacts, later)
             move_to_goal(sim, lift_only=bool(later))
         for _ in range(cfg.corrections):
             # Closed loop on the object: OCAO again from the measured state, without the lift, while
-            # the result is outside the tolerance (the grasps give a little under load).
-            pe, je = goal_errors(sim)
+            # the result is outside the tolerance (the grasps give a little under load), as perceived.
+            sim.perceive("correction")
+            pe, je = goal_errors(sim, perceived=True)
             if within_tolerance(sim, pe, je):
                 break
             move_to_goal(sim, lift_height=0.0, phase="correction")
@@ -117,7 +125,8 @@ def run_episode(scene, contacts: list[ContactTuple], cfg: EpisodeConfig, observe
         final_part_poses=scene.part_poses(sim.d), final_joints=scene.object_joints(sim.d), sim_steps=sim.steps,
         sim_seconds=float(sim.d.time), plan_seconds=sim.plan_seconds, wall_seconds=time.perf_counter() - t0,
         tolerances={"pos_m": cfg.pos_tol, "rot_deg": cfg.rot_tol_deg, "joint_deg": cfg.joint_tol_deg},
-        trajectory=sim.trajectory, events=sim.events, failure_contacts=failure_contacts)
+        trajectory=sim.trajectory, events=sim.events, failure_contacts=failure_contacts,
+        perceptions=sim.perceptions)
 
 
 def _replaced(contacts: list[ContactTuple], group: list[int], new: dict | None) -> list[ContactTuple]:
@@ -150,7 +159,8 @@ def grasp_with_repositioning(sim: EpisodeSim, group: list[int], contacts: list[C
     lifted = None  # the root's pose where the lift ended, the start of the lowering
     for step in steps:
         if step == "raise":
-            lifted = sim.part_poses()[0]
+            sim.perceive("raise")
+            lifted = sim.perceived_part_poses()[0]
             raise_held(sim, RAISE_HEIGHT)
         elif step is not None:
             lower_held(sim, step, start=lifted)
@@ -162,14 +172,15 @@ def grasp_with_repositioning(sim: EpisodeSim, group: list[int], contacts: list[C
                 raise
 
 
-def assign_arms(scene, part_contacts: list[ContactTuple]) -> list[ContactTuple]:
+def assign_arms(scene, part_contacts: list[ContactTuple], poses: np.ndarray | None = None) -> list[ContactTuple]:
     """Contact tuples in arm order: arms take parts so that the total distance from arm base to grasp
     point (at the initial state) is smallest — the parts of pliers overlap at the pivot, their
-    handles do not. ``part_contacts`` has one tuple per part."""
+    handles do not. ``part_contacts`` has one tuple per part; ``poses`` [P, 4, 4]: the part poses
+    to place them with (default: the initial state's true poses; an evaluation passes its estimate)."""
     n = len(scene.arms)
     if len(part_contacts) != n:
         raise ValueError(f"{len(part_contacts)} contact tuples for {n} arms: one arm per part")
-    poses = scene.initial.part_poses
+    poses = scene.initial.part_poses if poses is None else poses
     mids = np.array([np.mean(c.world(poses[c.part]), axis=0) for c in part_contacts])
     bases = np.array([a.base_pos for a in scene.arms])
     best = min(permutations(range(n)), key=lambda perm: sum(norm(bases[k, :2] - mids[perm[k], :2])

@@ -10,6 +10,9 @@ jointly (best total score among compatible ones), looking ahead to the arms that
 (sequential order): a first grasp that leaves the next arm no compatible option is taken only
 when nothing else is. Everything is planned before anything moves.
 
+The object is where the episode's perception puts it (``EpisodeSim.seen``: the poses a group plans
+on, and the object in the collision checks); the arms are where they are measured.
+
 Collision checks run on the episode's planning model, whose arm geoms carry a margin of
 ``arm_clearance``: another arm counts as hit within it, the object and the table within
 ``object_clearance`` on the way in, and only when penetrated by more than 1 mm once the fingers
@@ -90,7 +93,8 @@ class GraspPlanner:
         self.sim = sim
         self.m, self.pm, self.pd = sim.m, sim.plan_model, sim.plan_data
         self.predicted = base_qpos is not None
-        self.base = sim.d.qpos if base_qpos is None else np.asarray(base_qpos, float).copy()
+        # the object as perceived (the arms as measured); oracle: ``sim.d.qpos`` itself
+        self.base = sim.believed_qpos() if base_qpos is None else np.asarray(base_qpos, float).copy()
         self.kd = mujoco.MjData(sim.m)  # kinematics of the base configuration
         self.kd.qpos[:] = self.base
         mujoco.mj_kinematics(sim.m, self.kd)
@@ -200,7 +204,7 @@ class GraspPlanner:
         goal_pose = sim.scene.goal.part_poses[contact.part]
         f1, f2 = contact.world(part_pose)
         on_table = False if self.predicted else sim.part_on_table(contact.part)
-        now = contact.world(sim.part_poses()[contact.part])  # the part's centre, from its contacts
+        now = contact.world(sim.perceived_part_poses()[contact.part])  # the part's centre, from its contacts
         inward = sim.hull_vertices([contact.part]).mean(axis=0) - (now[0] + now[1]) / 2
         grip = open_for(a, norm(f2 - f1), cfg.open_margin)
         tips = finger_points(sim.m, self.kd, a, grip) if on_table else None
@@ -409,7 +413,7 @@ class GraspPlanner:
         lift = intermediate_lift(sim, [k for k in group])
         if lift is None:
             return None
-        predicted = sim.d.qpos.copy()
+        predicted = sim.believed_qpos().copy()
         predicted[sim.scene.object_qpos_adr[2]] += lift[2, 3]
         later = GraspPlanner(sim, predicted)
         theirs = {j: later.options(j, contacts[j], {})[0] for j in upcoming}
@@ -486,7 +490,7 @@ class GraspPlanner:
                                max_iters=cfg.planner_iters)
             if path is None:
                 return plans, o
-            inv = inv_pose(sim.part_poses()[o.part])
+            inv = inv_pose(sim.perceived_part_poses()[o.part])
             P = pregrasp(o.T, cfg.pregrasp_distance)
             plans[k] = GraspPlan(k, o.part, shortcut(path, free, sim.rng), o.q_pre, o.q_grasp, matmul(inv, P),
                                  matmul(inv, o.T), o.grip, o.q_final)

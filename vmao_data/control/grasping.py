@@ -3,8 +3,9 @@ check that both fingers hold the part.
 
 Execution: each arm follows its joint path to the pre-grasp pose (one arm after the other, in
 planning order), then the group approaches together with OSC along the approach axis, the targets
-following the part's measured pose (a part that hangs from a lifted one may swing), closes, and is
-checked: every finger must touch the part and no other part of the object.
+following the part's perceived pose (a part that hangs from a lifted one may swing: an estimating
+perception rescans it every ``track_period``, see ``EpisodeSim.track``), closes, and is checked:
+every finger must touch the part and no other part of the object.
 """
 
 from __future__ import annotations
@@ -29,18 +30,21 @@ def execute_grasps(sim: EpisodeSim, group: list[int], contacts: list[ContactTupl
         sim.mark("transit", f"arm{k}")
         sim.grip[k] = plans[k].grip
         sim.follow_joint_path(k, *timed_path(plans[k].path, cfg.arm_speed * sim.arms[k].speed_scale))
-        sim.targets[k] = matmul(sim.part_poses()[plans[k].part], plans[k].pre_in_part)
+        sim.targets[k] = matmul(sim.perceived_part_poses()[plans[k].part], plans[k].pre_in_part)
         sim.converge([k])
     sim.mark("approach", ",".join(f"arm{k}" for k in group))
     n = max(1, int(cfg.approach_seconds / sim.dt))
+    parts = [p.part for p in plans.values()]
     for i in range(1, n + 1):
-        poses = sim.part_poses()
+        sim.track(parts)
+        poses = sim.perceived_part_poses()
         for k, p in plans.items():
             sim.targets[k] = matmul(poses[p.part], interpolate_pose(p.pre_in_part, p.grasp_in_part, i / n))
             sim.posture[k] = p.q_pre + (i / n) * (p.q_grasp - p.q_pre)  # the postures checked for clearance
         sim.step(1)
     for _ in range(int(0.5 / sim.dt)):  # settle on the grasp poses, still following the parts
-        poses = sim.part_poses()
+        sim.track(parts)
+        poses = sim.perceived_part_poses()
         for k, p in plans.items():
             sim.targets[k] = matmul(poses[p.part], p.grasp_in_part)
         sim.step(1)

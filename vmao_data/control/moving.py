@@ -3,7 +3,8 @@
 The root part's pose, if the root is held, and each joint whose parent and child parts are both
 held, move along a lift - move - lower path (the lift only while the root still rests on the
 table); the joints change during the middle leg. Grippers follow OCAO's targets, computed from
-the measured part poses and joint axes at the start of the move. Each holding arm's redundancy
+the perceived part poses, joint values and joint axes at the start of the move (``EpisodeSim.seen``,
+estimated afresh there: ``EpisodeSim.perceive``). Each holding arm's redundancy
 follows a joint path solved for those targets before the move starts (``follow_targets``), clear
 of its joint limits. Parts not yet grasped are left uncontrolled. Slip is measured within each
 move, from where it starts.
@@ -36,7 +37,7 @@ def intermediate_lift(sim: EpisodeSim, group: list[int]) -> np.ndarray | None:
     has lifted it; None when it will tilt the object instead, or lifts are off."""
     if sim.cfg.lift_height <= 0:
         return None
-    root_now = sim.part_poses()[0]
+    root_now = sim.perceived_part_poses()[0]
     if not sim.part_on_table(0):
         return np.eye(4)  # lifted by an earlier group already: a later group's lift-only move stays put
     com, mass = sim.object_com()
@@ -83,21 +84,24 @@ def move_to_goal(sim: EpisodeSim, lift_height: float | None = None, phase: str =
     the root part rests on the table, none otherwise. ``lift_only``: stop after the lift (a first
     group in sequential order lifts its part towards the goal; the next group grasps what hangs
     from it)."""
+    sim.perceive(phase if not lift_only else "lift")
     scene, m, d, cfg = sim.scene, sim.m, sim.d, sim.cfg
+    seen = sim.seen  # the object as perceived at the start of the move
     info = scene.asset
     names = list(scene.part_names)
     held_parts = set(sim.held.values())
     root = 0
-    poses = sim.part_poses()
+    poses = sim.perceived_part_poses()
     goal = scene.goal
     parent = {p["name"]: p["parent"] for p in info["parts"]}
     axes, deltas = [], []
-    q_now = scene.object_joints(d)
+    q_now = sim.perceived_joints()
     for k, j in enumerate(info["joints"]):
         child, par = names.index(j["part"]), names.index(parent[j["part"]])
         if child in held_parts and par in held_parts:
             jid = m.joint(j["mjcf"]).id
-            axes.append(JointAxis(parent[j["part"]], j["part"], j["type"], d.xanchor[jid].copy(), d.xaxis[jid].copy()))
+            axes.append(JointAxis(parent[j["part"]], j["part"], j["type"], seen.xanchor[jid].copy(),
+                                  seen.xaxis[jid].copy()))
             deltas.append(float(goal.joints[k] - q_now[k]))
     root_now = poses[root]
     root_goal = goal.part_poses[root] if root in held_parts else root_now
@@ -162,7 +166,8 @@ def lower_held(sim: EpisodeSim, fraction: float, start: np.ndarray | None = None
     table or the part: a laptop tilted back swings its screen away from the arms), the first group
     lowers the object and the next group plans again — a move, like the lift, on OCAO's targets
     for the root's motion."""
-    root_now = sim.part_poses()[0]
+    sim.perceive("lower")
+    root_now = sim.perceived_part_poses()[0]
     start = root_now if start is None else start
     _reposition_held(sim, interpolate_pose(start, sim.lift_start, fraction), "lower")
 
@@ -178,7 +183,8 @@ def raise_held(sim: EpisodeSim, height: float) -> None:
     under the object for the next hand to come in from below or from the side, where the hands
     would meet above it (two Panda hands, 21 cm wide along the closing axes, on neighbouring
     plier handles)."""
-    target = sim.part_poses()[0].copy()
+    sim.perceive("raise")
+    target = sim.perceived_part_poses()[0].copy()
     target[2, 3] += height
     _reposition_held(sim, target, "raise")
 
@@ -187,7 +193,8 @@ def _reposition_held(sim: EpisodeSim, target: np.ndarray, phase: str) -> None:
     """Move the held root part from where it is to ``target`` [4, 4] (a straight interpolation of
     OCAO's targets for the root's motion), then hold for ``hold_seconds``."""
     names = list(sim.scene.part_names)
-    root_now = sim.part_poses()[0]
+    sim.perceive(phase)
+    root_now = sim.perceived_part_poses()[0]
     grip_now = {k: sim.targets[k].copy() for k in sim.held}
     sim.rewatch_slip()
     sim.mark(phase, ",".join(f"arm{k}" for k in sim.held))

@@ -4,6 +4,11 @@
 tracking along a planned path, or OSC towards a grip-site target) and the gripper commands, steps
 the physics ``control_every`` times and runs the failure checks. Physics only: nothing here writes
 the object's or the arms' state; the phases (``grasping``, ``moving``) only change targets.
+
+What the phases know of the object goes through ``perception`` (``control.perception``): they read
+``seen`` (``perceived_part_poses``, ``perceived_joints``, ``believed_qpos``, ``hull_vertices``,
+``part_on_table``, ``object_com``), refreshed by ``perceive`` at phase boundaries; with the default
+oracle ``seen`` is ``d``. The monitor, the trajectory and the outcome read ``d`` (``true_part_poses``).
 """
 
 from __future__ import annotations
@@ -17,18 +22,26 @@ from vmao_data.control.kinematics import site_pose
 from vmao_data.control.linalg import inv_pose, matmul, norm, pose_error
 from vmao_data.control.monitor import FailureMonitor
 from vmao_data.control.osc import OperationalSpaceController, OSCGains
+from vmao_data.control.perception import OraclePerception, Perception, check_object_qpos
 
 
 class EpisodeSim:
     """The state of one running episode. Phases read it and set ``targets``, ``joint_target``,
     ``posture``, ``grip`` and ``carrying``; ``step`` turns those into torques."""
 
-    def __init__(self, scene, cfg: EpisodeConfig, observer=None):
+    def __init__(self, scene, cfg: EpisodeConfig, observer=None, perception: Perception | None = None):
         self.scene, self.cfg, self.m = scene, cfg, scene.model
         # observer.on_period(sim) after every control period, observer.on_event(t, phase, detail):
         # for recordings (view) that need more than the trajectory; it must not change the sim.
         self.observer = observer
         self.d = scene.reset()
+        self.perception = OraclePerception() if perception is None else perception
+        # The controller's belief about the object: the simulation itself (oracle) or an MjData whose
+        # object qpos is the latest estimate (its arm qpos is stale: read the arms from ``d``).
+        self.seen = self.d if self.perception.live else mujoco.MjData(self.m)
+        self.perceived_at: float | None = None  # sim time of the latest estimate
+        # (time s, reason, perceived object qpos [7 + J], true object qpos [7 + J]) per estimate
+        self.perceptions: list[tuple[float, str, np.ndarray, np.ndarray]] = []
         self.scratch = mujoco.MjData(self.m)
         self.M_full = np.zeros((self.m.nv, self.m.nv))
         self.dt = self.m.opt.timestep * cfg.control_every
@@ -161,16 +174,59 @@ class EpisodeSim:
     def set_plan_fingers(self, data: mujoco.MjData, k: int, ctrl: np.ndarray) -> None:
         set_fingers(self.m, data, self.arms[k], ctrl)
 
+    # --- perception ---------------------------------------------------------------------------
+    def perceive(self, reason: str) -> None:
+        """Estimate the object's configuration now (a phase boundary); a no-op for a live (oracle)
+        perception, and when an estimate was made at this very simulated time already."""
+        if self.perception.live or self.perceived_at == float(self.d.time):
+            return
+        adr = self.scene.object_qpos_adr
+        q = check_object_qpos(self.perception.object_qpos(self, reason), len(adr), reason)
+        seen = self.seen
+        seen.qpos[:] = self.d.qpos
+        seen.qpos[adr] = q
+        mujoco.mj_kinematics(self.m, seen)
+        mujoco.mj_comPos(self.m, seen)  # subtree_com (object_com)
+        self.perceived_at = float(self.d.time)
+        self.perceptions.append((self.perceived_at, reason, q.copy(), self.d.qpos[adr].copy()))
+
+    def track(self, parts: list[int]) -> None:
+        """During an approach: estimate again when ``track_period`` s have passed since the last
+        estimate and one of ``parts`` does not rest on the table (it may swing). Oracle: live."""
+        period = self.perception.track_period
+        if self.perception.live or not period or self.perceived_at is None:
+            return
+        if float(self.d.time) - self.perceived_at >= period and not all(self.part_on_table(p) for p in parts):
+            self.perceive("track")
+
+    def perceived_part_poses(self) -> np.ndarray:
+        """[P, 4, 4] the part poses the controller believes (the simulation's with the oracle)."""
+        return self.scene.part_poses(self.seen)
+
+    def perceived_joints(self) -> np.ndarray:
+        """[J] the object's joint values the controller believes."""
+        return self.scene.object_joints(self.seen)
+
+    def believed_qpos(self) -> np.ndarray:
+        """[nq] the arms' measured joints with the object as perceived (oracle: ``d.qpos`` itself)."""
+        if self.seen is self.d:
+            return self.d.qpos
+        q = self.d.qpos.copy()
+        adr = self.scene.object_qpos_adr
+        q[adr] = self.seen.qpos[adr]
+        return q
+
     # --- measurements -------------------------------------------------------------------------
-    def part_poses(self) -> np.ndarray:
+    def true_part_poses(self) -> np.ndarray:
+        """[P, 4, 4] the simulated part poses: for measuring outcomes, never for control."""
         return self.scene.part_poses(self.d)
 
     def site_in_part(self, k: int, part: int) -> np.ndarray:
-        """[4, 4] arm k's grip site in ``part``'s frame, now."""
-        return matmul(inv_pose(self.part_poses()[part]), site_pose(self.d, self.arms[k].site))
+        """[4, 4] arm k's grip site in ``part``'s (perceived) frame, now."""
+        return matmul(inv_pose(self.perceived_part_poses()[part]), site_pose(self.d, self.arms[k].site))
 
     def part_on_table(self, part: int, tol: float = 0.01) -> bool:
-        """Whether ``part``'s lowest collision vertex is within ``tol`` of the table top."""
+        """Whether ``part``'s lowest collision vertex (perceived) is within ``tol`` of the table top."""
         return self._lowest_vertex(part) <= self.scene.table_top_z + tol
 
     def _lowest_vertex(self, part: int) -> float:
@@ -178,8 +234,8 @@ class EpisodeSim:
         return float(v[:, 2].min()) if len(v) else np.inf
 
     def hull_vertices(self, parts: list[int] | None = None) -> np.ndarray:
-        """[V, 3] world vertices of the collision hulls of ``parts`` (all parts: None), now."""
-        m, d = self.m, self.d
+        """[V, 3] world vertices of the collision hulls of ``parts`` (all parts: None), as perceived now."""
+        m, d = self.m, self.seen
         out = []
         for p in range(len(self.part_geoms)) if parts is None else parts:
             for g in self.part_geoms[p]:
@@ -192,9 +248,9 @@ class EpisodeSim:
         return np.concatenate(out) if out else np.zeros((0, 3))
 
     def object_com(self) -> tuple[np.ndarray, float]:
-        """([3] centre of mass, total mass) of the object, now."""
+        """([3] centre of mass, total mass) of the object, as perceived now."""
         root = self.scene.part_body_ids[0]
-        return self.d.subtree_com[root].copy(), float(self.m.body_subtreemass[root])
+        return self.seen.subtree_com[root].copy(), float(self.m.body_subtreemass[root])
 
 
 def timed_path(path: list[np.ndarray], speed: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
