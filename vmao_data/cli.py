@@ -465,7 +465,8 @@ def train_cmd(
     rollout_episodes: int = typer.Option(2, help="Held-out scenes (episodes) per rollout."),
     rollout_seed: int = typer.Option(1000, help="Base seed of the rollout scenes (as evaluate's --seed)."),
     rollout_assets: Path = typer.Option(Path("out/assets"), help="Built assets folder holding the dataset's asset."),
-    rollout_estimator: str = typer.Option("icp", help="Part poses in rollouts: icp | oracle."),
+    rollout_perception: str = typer.Option("estimated", help="Perception in rollouts: estimated | oracle "
+                                                             "(as evaluate's --perception)."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
 ):
     """Train the contact model (CVAE or Top-1) from a frozen dataset version, with checkpoints, rollouts and a Rerun log."""
@@ -490,7 +491,7 @@ def train_cmd(
                       val_fraction=val_fraction, val_every=val_every, checkpoint_every=checkpoint_every,
                       allow_unfrozen=allow_unfrozen, device=device, rerun=not no_rrd, rrd=rrd, model_config=mc,
                       rollout_every=rollout_every, rollout_episodes=rollout_episodes, rollout_seed=rollout_seed,
-                      rollout_assets=rollout_assets, rollout_estimator=rollout_estimator)
+                      rollout_assets=rollout_assets, rollout_perception=rollout_perception)
     with progress() as bar:
         task = bar.add_task(f"train {model}", total=steps)
 
@@ -520,7 +521,9 @@ def evaluate_cmd(
     runs: int = typer.Option(50, help="Seeded runs."),
     seed: int = typer.Option(1000, help="Base seed of the runs."),
     attempts: int = typer.Option(5, help="Contact samples per run when a grasp cannot be planned."),
-    estimator: str = typer.Option("icp", help="Part pose estimator: icp | oracle."),
+    perception: str = typer.Option("estimated", help="estimated: part poses and joints from ICP on fresh scans, for "
+                                                     "sampling and for the controller; oracle: the simulator's truth."),
+    depth_noise: float = typer.Option(0.0, help="Gaussian noise on the scans' depth (standard deviation, metres)."),
     workers: int = typer.Option(1, help="Worker processes."),
     scan_points: int = typer.Option(2048, help="Scan points (as the model was trained)."),
     out: Path = typer.Option(Path("out/evaluation"), help="Output folder; cells accumulate into one table."),
@@ -534,7 +537,8 @@ def evaluate_cmd(
 
     _check_order(order)
     cfg = EvaluateConfig(checkpoint=checkpoint, asset=asset, out=out, assets_dir=assets, robot=robot, arms=arms,
-                         order=order, runs=runs, seed=seed, attempts=attempts, estimator=estimator, workers=workers,
+                         order=order, runs=runs, seed=seed, attempts=attempts, perception=perception,
+                         depth_noise=depth_noise, workers=workers,
                          scan_points=scan_points)
     with progress() as bar:
         task = bar.add_task(f"evaluate {asset} {robot} {order}", total=runs)

@@ -1,26 +1,53 @@
 """Evaluation stage: closed-loop success rates in the layout of the paper's Table 1.
 
 ``evaluate(EvaluateConfig) -> EvaluateResult``. For each seeded run r: build the scene (seed from
-``(seed, r)``), scan it, estimate the part poses from the scan (ICP, or the oracle), sample contact
-tuples for each part from the model (inside that part's affordance region of the scan, two points
-the gripper can close on: the width range of the asset's seed demos), convert them into the part
-frames with the *estimated* poses, and execute. Each grasp group draws from the scene it meets
+``(seed, r)``), scan it, estimate the part poses from the scan, sample contact tuples for each part
+from the model (inside that part's affordance region of the scan, two points the gripper can close
+on: the width range of the asset's seed demos), convert them into the part frames with the
+*estimated* poses, and execute.
+
+Perception (``EvaluateConfig.perception``, ``--perception``), what the run knows of the object:
+
+- ``estimated`` (default): part poses from ICP (``pose_estimation.ICPEstimator``) on each scan's
+  camera points, the object-mesh points merged into the scan at those estimated poses; the object's
+  qpos (root pose, joint values from the relative part poses, ``control.perception``) and its part
+  poses by forward kinematics from it. The controller uses them (:class:`ScanPerception`): a fresh
+  scan and estimate before each group plans, before each move, before each corrective move, and
+  every ``TRACK_PERIOD`` s while an approach closes on a part that does not rest on the table.
+  The sampling mask is the affordance of the posed part models (``scan.model_labels``: each point
+  takes the part and affordance of the nearest canonical point within 5 mm), not the renderer's
+  segmentation. A scan whose parts cannot be registered ends the run as ``perception_failed``.
+  What the estimate still takes from the renderer: ICP's input points are split by part with the
+  rendered segmentation (standing in for a segmentation network), and the scan's crop box is
+  placed around the true object (10 cm margin).
+- ``oracle``: the simulator's truth everywhere (poses recorded in the scan, mesh points at the
+  true poses, the renderer's segmentation for the mask, the controller reading the simulation).
+
+``depth_noise`` (``--depth-noise``, metres): Gaussian noise on every rendered depth (``ScanConfig``),
+seeded by the scene; 0 keeps the scans bit for bit as without it. Each grasp group draws from the scene it meets
 (paper 3.2): before a later group plans, the scene is scanned again (the earlier groups' parts
 lifted), poses are estimated on that scan, and the group's tuples are drawn on it. A run whose
 first grasp cannot be planned (IK failed or no path, before any arm moved) samples again, up to
 ``attempts``; a planning failure of a later group, after the first has grasped and moved, ends
 the run as a failure. Every number in the table comes from executed episodes.
 
-Outputs under ``out/`` (cells accumulate, so several evaluations fill one table):
-- ``cells/ROBOT__METHOD__ORDER__ASSET.parquet``  one row per run (seed, success, cause, attempts, ...)
-- ``episodes/ROBOT__METHOD__ORDER__ASSET/run_XXXX.json``  per run: asset, robot, arms, order, seed,
-  contacts (part frame, and the scan each was drawn on), scans taken, outcome; ``run_XXXX.npz``: the
-  S scans of the executed attempt (``xyz [S, N, 3]``, ``rgb``, ``part``, ``affordance``) and the
-  model's probabilities on each (``probability [S, N, 2]``)
-- ``table.md``, ``table.csv``  success rate with its 95 % Wilson interval per (robot, method, order)
-  x object, from every *current* cell: a cell whose checkpoint file is gone or no longer holds the
-  bytes it was evaluated with (sha256 recorded per row), or that evaluated an asset other than the
-  one its checkpoint was trained on, is left out and listed under the table as stale
+Outputs under ``out/`` (cells accumulate, so several evaluations fill one table). ``MODE`` is the
+perception mode, with the depth noise when there is some: ``estimated``, ``oracle``,
+``estimated-depth2mm`` (:func:`perception_mode`):
+- ``cells/ROBOT__METHOD__ORDER__ASSET__MODE.parquet``  one row per run (seed, success, cause,
+  attempts, perception, depth_noise_m, pose estimate errors, ...)
+- ``episodes/ROBOT__METHOD__ORDER__ASSET__MODE/run_XXXX.json``  per run: asset, robot, arms, order,
+  seed, perception, contacts (part frame, and the scan each was drawn on), scans taken, every pose
+  estimate the controller made with its error against the truth, outcome; ``run_XXXX.npz``: the S
+  scans the contacts were drawn on in the executed attempt (``xyz [S, N, 3]``, ``rgb``, ``part`` and
+  ``affordance``: the renderer's; ``sampled_part``, ``sampled_affordance``: the labels the sampling
+  mask used) and the model's probabilities on each (``probability [S, N, 2]``)
+- ``table.md``, ``table.csv``  success rate with its 95 % Wilson interval per (robot, method, order,
+  perception mode) x object: cells of different perception modes are separate rows, never merged;
+  from every *current* cell: a cell whose checkpoint file is gone or no longer holds the bytes it
+  was evaluated with (sha256 recorded per row), that evaluated an asset other than the one its
+  checkpoint was trained on, or that records no perception mode (an older vmao), is left out and
+  listed under the table as stale
 """
 
 from __future__ import annotations
@@ -40,6 +67,14 @@ from vmao_data.errors import VmaoError
 from vmao_data.manifest import code_version, save_npz
 
 METHODS = {"cvae": "V-MAO", "top1": "Top-1 Point"}
+PERCEPTIONS = ("estimated", "oracle")
+TRACK_PERIOD = 0.25  # s of simulated time between rescans while an approach closes on a hanging part
+MASK_WITHIN = 0.005  # m: a scan point farther from every posed part model is not on the object
+
+
+def perception_mode(perception: str, depth_noise: float) -> str:
+    """The mode's name in cell names and the table: ``estimated``, ``oracle``, ``estimated-depth2mm``."""
+    return perception + (f"-depth{depth_noise * 1000:g}mm" if depth_noise > 0 else "")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,7 +89,8 @@ class EvaluateConfig:
     runs: int = 50
     seed: int = 1000  # disjoint from exploration seeds by default
     attempts: int = 5  # samples per run when the grasp cannot be planned
-    estimator: str = "icp"  # icp | oracle
+    perception: str = "estimated"  # estimated | oracle (see the module docstring)
+    depth_noise: float = 0.0  # m, Gaussian noise on each rendered depth of the scans (0: none)
     workers: int = 1
     scan_points: int = 2048
     scan_width: int = 320
@@ -116,32 +152,75 @@ def on_table_rise(asset: dict) -> float | None:
     return HORIZONTAL_RISE if rule_for(asset.get("category", "")).closing == "horizontal_across" else None
 
 
+@dataclasses.dataclass
+class Observation:
+    """One scan and what the run estimated on it."""
+
+    scan: object  # scan.Scan
+    time: float  # s, the simulated time it was taken at
+    reason: str
+    poses: np.ndarray  # [P, 4, 4] the part poses the run believes (estimated: forward kinematics of qpos)
+    qpos: np.ndarray  # [7 + J] the object's qpos the run believes
+    part: np.ndarray  # [N] i2 the part labels the sampling mask uses
+    affordance: np.ndarray  # [N] bool the affordance labels the sampling mask uses
+
+    def errors(self, part_names) -> dict:
+        """Translation (m) and rotation (deg) error per part, joint error (deg or m) per joint, against
+        the truth recorded in the scan."""
+        from vmao_data.pose_estimation import pose_errors
+
+        truth = {n: self.scan.part_poses[i] for i, n in enumerate(part_names)}
+        e = pose_errors({n: self.poses[i] for i, n in enumerate(part_names)}, truth)
+        joints = np.abs(self.qpos[7:] - np.asarray(self.scan.joints, float))
+        return {"time": self.time, "reason": self.reason,
+                "translation_m": [e[n]["translation_m"] for n in part_names],
+                "rotation_deg": [e[n]["rotation_deg"] for n in part_names],
+                "joint_error": [float(v) for v in joints]}
+
+
+class PerceptionFailed(VmaoError):
+    """A scan on which the run's perception found no estimate (or no affordance region)."""
+
+
 class _GroupSampler:
     """Contact tuples for one run, each grasp group's drawn from the scan it meets (paper 3.2:
     P(g1 | p(0)) P(g2 | p(1)) ...): the first group's from the scan of the initial scene (``attempts``
     draws per part, tried in turn while nothing has moved), a later group's from a fresh scan taken
     by :func:`run_episode`'s ``before_group`` hook once the earlier groups have lifted their parts
-    (one draw: a failure after physical execution is the run's result). Poses come from the
-    estimator on the same scan; the tuples are stored in the part frames of those estimates."""
+    (one draw: a failure after physical execution is the run's result). Poses come from the run's
+    perception on the same scan; the tuples are stored in the part frames of those poses. Every scan
+    the run takes (also the controller's, :class:`ScanPerception`) is an :class:`Observation`."""
 
     def __init__(self, cfg: EvaluateConfig, scene, model, seed: int):
         from vmao_data.affordance import grasp_width_of
+        from vmao_data.control.perception import ObjectGeometry
         from vmao_data.pose_estimation import ICPEstimator, OracleEstimator
         from vmao_data.rendering import RGBDRenderer
-        from vmao_data.scan import ScanConfig
+        from vmao_data.scan import CanonicalCloud, ScanConfig
 
         self.cfg, self.scene, self.model, self.seed = cfg, scene, model, seed
-        self.scan_cfg = ScanConfig(width=cfg.scan_width, height=cfg.scan_height, n_points=cfg.scan_points)
-        self.estimator = ICPEstimator() if cfg.estimator == "icp" else OracleEstimator()
+        self.estimated = cfg.perception == "estimated"
+        self.scan_cfg = ScanConfig(width=cfg.scan_width, height=cfg.scan_height, n_points=cfg.scan_points,
+                                   depth_noise=cfg.depth_noise)
+        self.estimator = ICPEstimator() if self.estimated else OracleEstimator()
+        self.geometry = ObjectGeometry(scene)
+        self.cloud = CanonicalCloud.load(scene.asset) if self.estimated else None
         self.width = grasp_width_of(scene.asset)
         self.max_rise = on_table_rise(scene.asset)
         self.renderer = RGBDRenderer(scene.model, cfg.scan_width, cfg.scan_height)
-        self.scans, self.estimates, self.maps = [], [], []  # per scan taken in the current attempt
+        self.scans, self.observed, self.maps = [], [], []  # per scan drawn on in the current attempt
         self.drawn: dict[int, tuple] = {}  # arm -> (ContactTuple, scan index) drawn by the hook
+        self.observations: list[Observation] = []  # every scan of the run, all attempts
+        self._last: tuple | None = None  # (data, time, Observation) of the latest scan
+
+    @property
+    def estimates(self) -> list[np.ndarray]:
+        """[P, 4, 4] believed part poses per scan drawn on."""
+        return [o.poses for o in self.observed]
 
     def restart(self) -> None:
         """A new attempt: keep the first scan only, forget the later groups' draws."""
-        self.scans, self.estimates, self.maps = self.scans[:1], self.estimates[:1], self.maps[:1]
+        self.scans, self.observed, self.maps = self.scans[:1], self.observed[:1], self.maps[:1]
         self.drawn = {}
 
     def executed(self, contacts) -> list[tuple]:
@@ -152,34 +231,72 @@ class _GroupSampler:
     def close(self) -> None:
         self.renderer.close()
 
-    def scan(self, data=None):
-        """Scan ``data`` (the initial state by default), estimate the part poses on it, keep both."""
-        from vmao_data.scan import scan_scene
+    def observe(self, data=None, reason: str = "draw") -> Observation:
+        """Scan ``data`` (the initial state by default) and estimate the object on it; a second call
+        for the same data at the same simulated time returns the same observation. Raises
+        :class:`PerceptionFailed` when the estimate cannot be made."""
+        from vmao_data.pose_estimation import PoseEstimationError
+        from vmao_data.scan import ScanError, model_labels, scan_scene
 
-        scan = scan_scene(self.scene, self.scan_cfg, data=data, renderer=self.renderer)
-        self.scans.append(scan)
-        self.estimates.append(self.estimator.estimate(scan, self.scene.asset))
-        self.maps.append(self._probability_map(scan))
-        return scan
+        data = self.scene.data if data is None else data
+        if self._last is not None and self._last[0] is data and self._last[1] == float(data.time):
+            return self._last[2]
+        believed = {}
+
+        def estimate(camera_scan) -> np.ndarray:
+            est = np.stack([T for T in map(self.estimator.estimate(camera_scan, self.scene.asset).get,
+                                            self.scene.part_names)])
+            q = self.geometry.qpos(est)
+            # estimated: the poses of the kinematic model at the estimated qpos (what the controller
+            # sees); the oracle: the recorded truth itself
+            believed["qpos"], believed["poses"] = q, self.geometry.part_poses(q) if self.estimated else est
+            return believed["poses"]
+
+        try:
+            if self.estimated:
+                scan = scan_scene(self.scene, self.scan_cfg, data=data, renderer=self.renderer, mesh_poses=estimate)
+                part, affordance = model_labels(scan.xyz, believed["poses"], self.cloud, MASK_WITHIN)
+            else:
+                scan = scan_scene(self.scene, self.scan_cfg, data=data, renderer=self.renderer)
+                estimate(scan)  # the oracle: the truth recorded in the scan
+                part, affordance = scan.part, scan.affordance
+        except (PoseEstimationError, ScanError) as e:
+            raise PerceptionFailed(f"scan at t = {float(data.time):.3f} s ({reason}): {e}") from None
+        obs = Observation(scan, float(data.time), reason, believed["poses"], believed["qpos"], part, affordance)
+        self.observations.append(obs)
+        self._last = (data, float(data.time), obs)
+        return obs
+
+    def scan(self, data=None, reason: str = "draw"):
+        """Observe ``data`` and keep it as a scan to draw on (with the model's map)."""
+        obs = self.observe(data, reason)
+        self.scans.append(obs.scan)
+        self.observed.append(obs)
+        self.maps.append(self._probability_map(obs.scan))
+        return obs.scan
 
     def draws(self, scan, parts: list[int], k: int, stream: int, on_table: bool
               ) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-        """Per part: ``k`` tuples inside its affordance region of ``scan``, each a pair of points
-        the gripper can close on (the seed demos' width range; while the parts lie on the table,
-        the closing axis of :func:`on_table_rise`): (indices [k, 2], points [k, 2, 3])."""
+        """Per part: ``k`` tuples inside its affordance region of ``scan`` (the labels of the latest
+        observation drawn on: the renderer's with the oracle, the posed models' when estimated),
+        each a pair of points the gripper can close on (the seed demos' width range; while the parts
+        lie on the table, the closing axis of :func:`on_table_rise`): (indices [k, 2], points [k, 2, 3])."""
         import torch
 
         from vmao_model.data import rgb_to_float
         from vmao_model.sampling import sample_contact_tuples
 
+        obs = self.observed[-1]
+        assert obs.scan is scan
         xyz, rgb = torch.as_tensor(scan.xyz, dtype=torch.float32), rgb_to_float(scan.rgb)
         gen = torch.Generator().manual_seed(int(np.random.SeedSequence([self.seed, stream]).generate_state(1)[0]))
         out = {}
         for i in parts:
-            mask = torch.as_tensor(scan.affordance & (scan.part == i))
+            mask = torch.as_tensor(obs.affordance & (obs.part == i))
             if not bool(mask.any()):
-                raise VmaoError(f"seed {self.seed}: part {self.scene.part_names[i]!r} has no affordance points "
-                                f"in scan {len(self.scans) - 1}")
+                msg = (f"seed {self.seed}: part {self.scene.part_names[i]!r} has no affordance points "
+                       f"in scan {len(self.scans) - 1}")
+                raise PerceptionFailed(msg) if self.estimated else VmaoError(msg)
             idx, pts = sample_contact_tuples(self.model, xyz, rgb, mask, k, generator=gen, width=self.width,
                                              max_rise=self.max_rise if on_table else None)
             out[i] = (idx.numpy(), pts.numpy())
@@ -189,23 +306,23 @@ class _GroupSampler:
         """Draw ``a`` as a :class:`ContactTuple` in the part frame of the latest scan's estimate."""
         from vmao_data.control import ContactTuple
 
-        T = self.estimates[-1][self.scene.part_names[part]]
+        T = self.observed[-1].poses[part]
         idx, pts = draw
         f1, f2 = (T[:3, :3].T @ (pts[a, k].astype(np.float64) - T[:3, 3]) for k in (0, 1))
         return ContactTuple(part, f1, f2, int(idx[a, 0]), int(idx[a, 1]))
 
     def before_group(self, contacts_of_arm):
-        """The ``before_group`` hook: a fresh scan of ``sim.d``, one draw per arm of the group."""
+        """The ``before_group`` hook: a fresh scan of ``sim.d`` (the controller's own when it has just
+        perceived), one draw per arm of the group."""
         from vmao_data.control import EpisodeFailure
-        from vmao_data.pose_estimation import PoseEstimationError
 
         def hook(sim, g, group):
             try:
-                scan = self.scan(sim.d)
-            except PoseEstimationError as e:  # the run's outcome, not a crash of the evaluation
+                scan = self.scan(sim.d, f"group {g}")
+                parts = [contacts_of_arm[k].part for k in group]
+                draws = self.draws(scan, parts, 1, stream=g, on_table=False)  # an earlier group lifted the object
+            except PerceptionFailed as e:  # the run's outcome, not a crash of the evaluation
                 raise EpisodeFailure("perception_failed", f"scan before group {g}: {e}") from None
-            parts = [contacts_of_arm[k].part for k in group]
-            draws = self.draws(scan, parts, 1, stream=g, on_table=False)  # an earlier group lifted the object
             new = {k: self.contact(contacts_of_arm[k].part, draws[contacts_of_arm[k].part], 0) for k in group}
             self.drawn.update({k: (c, len(self.scans) - 1) for k, c in new.items()})
             return new
@@ -226,10 +343,29 @@ class _GroupSampler:
         return torch.sigmoid(out.logits[0]).numpy().astype(np.float32)
 
 
+class ScanPerception:
+    """The controller's perception in ``estimated`` mode (``control.perception.Perception``): a fresh
+    scan of the simulation (never changed) and the run's ICP estimate on it."""
+
+    live = False
+    track_period = TRACK_PERIOD
+
+    def __init__(self, sampler: _GroupSampler):
+        self.sampler = sampler
+
+    def object_qpos(self, sim, reason: str) -> np.ndarray:
+        from vmao_data.control import EpisodeFailure
+
+        try:
+            return self.sampler.observe(sim.d, reason).qpos.copy()
+        except PerceptionFailed as e:
+            raise EpisodeFailure("perception_failed", str(e)) from None
+
+
 def _run_one(cfg: EvaluateConfig, r: int, cell_dir: Path) -> dict:
     import torch
 
-    from vmao_data.control import EpisodeConfig, assign_arms, run_episode
+    from vmao_data.control import EpisodeConfig, Outcome, assign_arms, run_episode
     from vmao_data.explore import trial_seed
     from vmao_data.orders import grasp_groups
     from vmao_data.scene import SceneConfig, build_scene
@@ -240,34 +376,53 @@ def _run_one(cfg: EvaluateConfig, r: int, cell_dir: Path) -> dict:
     scene = build_scene(SceneConfig(asset=cfg.asset, assets_dir=cfg.assets_dir, robot=cfg.robot, n_arms=cfg.arms,
                                     seed=seed))
     sampler = _GroupSampler(cfg, scene, load_model(cfg.checkpoint), seed)
+    perception = ScanPerception(sampler) if sampler.estimated else None  # None: the oracle, the sim itself
+    outcome, attempts, contacts = None, 0, []
     try:
-        first = sampler.scan()
-        parts = list(range(len(scene.part_names)))
-        # Every part drawn on the first scan: the first group grasps its draws; a later group's are
-        # what the planner anticipates for it (room to leave) until its own scan replaces them.
-        draws = sampler.draws(first, parts, cfg.attempts, stream=0, on_table=True)
-        first_group = set(grasp_groups(cfg.order, len(parts))[0])
-        outcome, attempts, contacts = None, 0, []
-        for a in range(cfg.attempts):
-            attempts = a + 1
-            sampler.restart()
-            contacts = assign_arms(scene, [sampler.contact(i, draws[i], a if i in first_group else 0) for i in parts])
-            outcome = run_episode(scene, contacts, EpisodeConfig(order=cfg.order, seed=seed),
-                                  before_group=sampler.before_group(contacts))
-            if outcome.cause not in ("ik_failed", "no_path") or moved_before_failure(outcome):
-                break  # resample only while nothing has moved: a failure after execution is the run's result
+        try:
+            first = sampler.scan()
+            parts = list(range(len(scene.part_names)))
+            # Every part drawn on the first scan: the first group grasps its draws; a later group's are
+            # what the planner anticipates for it (room to leave) until its own scan replaces them.
+            draws = sampler.draws(first, parts, cfg.attempts, stream=0, on_table=True)
+        except PerceptionFailed as e:  # nothing to execute: the run fails on perception
+            P = len(scene.part_names)
+            outcome = Outcome(False, "perception_failed", str(e), np.full((P, 2), np.nan),
+                              np.full(len(scene.asset["joints"]), np.nan), scene.initial.part_poses,
+                              scene.initial.joints, 0, 0.0, 0.0, 0.0, {})
+        if outcome is None:
+            first_group = set(grasp_groups(cfg.order, len(parts))[0])
+            believed = sampler.estimates[0] if sampler.estimated else None  # oracle: the initial truth
+            for a in range(cfg.attempts):
+                attempts = a + 1
+                sampler.restart()
+                contacts = assign_arms(scene, [sampler.contact(i, draws[i], a if i in first_group else 0)
+                                               for i in parts], believed)
+                outcome = run_episode(scene, contacts, EpisodeConfig(order=cfg.order, seed=seed),
+                                      before_group=sampler.before_group(contacts), perception=perception)
+                if outcome.cause not in ("ik_failed", "no_path") or moved_before_failure(outcome):
+                    break  # resample only while nothing has moved: a failure after execution is the run's result
     finally:
         sampler.close()
-    scans, estimates = sampler.scans, sampler.estimates
+    scans = sampler.scans
     anticipated, contacts = contacts, sampler.executed(contacts)
-    truth = scene.initial.part_poses
-    pose_err = [float(np.linalg.norm(estimates[0][n][:3, 3] - truth[i][:3, 3])) for i, n in enumerate(scene.part_names)]
+    errors = [o.errors(scene.part_names) for o in sampler.observations]
+    translation = [e for o in errors for e in o["translation_m"]]
     stem = cell_dir / f"run_{r:04d}"
-    save_npz(stem.with_suffix(".npz"), xyz=np.stack([s.xyz for s in scans]), rgb=np.stack([s.rgb for s in scans]),
-             part=np.stack([s.part for s in scans]), affordance=np.stack([s.affordance for s in scans]),
-             probability=np.stack(sampler.maps))
+    N = cfg.scan_points
+
+    def stacked(items, shape, dtype):  # [S, ...]; no scan (the first one failed): [0, ...]
+        return np.stack(items) if items else np.zeros((0, *shape), dtype)
+
+    save_npz(stem.with_suffix(".npz"), xyz=stacked([s.xyz for s in scans], (N, 3), np.float32),
+             rgb=stacked([s.rgb for s in scans], (N, 3), np.uint8), part=stacked([s.part for s in scans], (N,), np.int16),
+             affordance=stacked([s.affordance for s in scans], (N,), bool),
+             sampled_part=stacked([o.part for o in sampler.observed], (N,), np.int16),
+             sampled_affordance=stacked([o.affordance for o in sampler.observed], (N,), bool),
+             probability=stacked(sampler.maps, (N, 2), np.float32))
     (stem.with_suffix(".json")).write_text(json.dumps({
         "asset": cfg.asset, "robot": cfg.robot, "arms": cfg.arms, "order": cfg.order, "seed": seed, "run": r,
+        "perception": cfg.perception, "depth_noise_m": cfg.depth_noise,
         "contacts": [{"part": scene.part_names[c.part], "finger1": list(map(float, c.finger1)),
                       "finger2": list(map(float, c.finger2)), "scan": g,
                       # what the planner anticipated for this arm until its own scan (the earlier
@@ -277,12 +432,15 @@ def _run_one(cfg: EvaluateConfig, r: int, cell_dir: Path) -> dict:
                      for (c, g), a in zip(contacts, anticipated)],
         "scans": len(scans),
         "outcome": {"success": outcome.success, "cause": outcome.cause, "detail": outcome.detail},
-        "attempts": attempts, "pose_estimate_error_m": pose_err, "probability": stem.with_suffix(".npz").name,
+        "attempts": attempts, "pose_estimate_error_m": errors[0]["translation_m"] if errors else [],
+        "pose_estimates": errors, "probability": stem.with_suffix(".npz").name,
     }, indent=2, sort_keys=True))
     return {"run": r, "seed": seed, "success": outcome.success, "cause": outcome.cause, "attempts": attempts,
-            "scans": len(scans), "max_part_error_m": float(outcome.part_errors[:, 0].max()),
-            "max_pose_estimate_error_m": max(pose_err), "sim_seconds": outcome.sim_seconds,
-            "wall_seconds": outcome.wall_seconds}
+            "scans": len(scans), "perception_scans": len(sampler.observations),
+            "max_part_error_m": float(outcome.part_errors[:, 0].max()),
+            "max_pose_estimate_error_m": max(translation, default=float("nan")),
+            "mean_pose_estimate_error_m": float(np.mean(translation)) if translation else float("nan"),
+            "sim_seconds": outcome.sim_seconds, "wall_seconds": outcome.wall_seconds}
 
 
 def evaluate(cfg: EvaluateConfig, on_run: Callable[[int, int], None] | None = None) -> EvaluateResult:
@@ -296,8 +454,10 @@ def evaluate(cfg: EvaluateConfig, on_run: Callable[[int, int], None] | None = No
         raise VmaoError(f"--runs must be at least 1, got {cfg.runs}")
     if cfg.attempts < 1:
         raise VmaoError(f"--attempts must be at least 1 (contact samples per run), got {cfg.attempts}")
-    if cfg.estimator not in ("icp", "oracle"):
-        raise VmaoError(f"unknown pose estimator {cfg.estimator!r}; one of icp, oracle")
+    if cfg.perception not in PERCEPTIONS:
+        raise VmaoError(f"unknown --perception {cfg.perception!r}; one of {', '.join(PERCEPTIONS)}")
+    if not (cfg.depth_noise >= 0.0 and math.isfinite(cfg.depth_noise)):
+        raise VmaoError(f"--depth-noise must be a standard deviation >= 0 in metres, got {cfg.depth_noise}")
     ckpt = load_checkpoint(cfg.checkpoint)
     method = METHODS.get(ckpt.model_kind, ckpt.model_kind)
     trained_on = ckpt.dataset.get("config", {}).get("asset")
@@ -307,7 +467,8 @@ def evaluate(cfg: EvaluateConfig, on_run: Callable[[int, int], None] | None = No
                         f"asset it was trained for")
     ckpt_path = resolve_checkpoint(cfg.checkpoint).resolve()
     ckpt_sha = sha256_file(ckpt_path)
-    cell = f"{cfg.robot}__{ckpt.model_kind}__{cfg.order}__{cfg.asset}"
+    mode = perception_mode(cfg.perception, cfg.depth_noise)
+    cell = f"{cfg.robot}__{ckpt.model_kind}__{cfg.order}__{cfg.asset}__{mode}"
     cell_dir = Path(cfg.out) / "episodes" / cell
     cell_dir.mkdir(parents=True, exist_ok=True)
     (Path(cfg.out) / "cells").mkdir(parents=True, exist_ok=True)
@@ -328,7 +489,8 @@ def evaluate(cfg: EvaluateConfig, on_run: Callable[[int, int], None] | None = No
             if on_run:
                 on_run(len(rows), cfg.runs)
     table = pa.Table.from_pylist([{**row, "robot": cfg.robot, "method": method, "order": cfg.order,
-                                   "asset": cfg.asset, "checkpoint": str(ckpt_path), "checkpoint_sha256": ckpt_sha,
+                                   "asset": cfg.asset, "perception": cfg.perception, "depth_noise_m": cfg.depth_noise,
+                                   "perception_mode": mode, "checkpoint": str(ckpt_path), "checkpoint_sha256": ckpt_sha,
                                    "checkpoint_step": ckpt.step, "trained_on": trained_on,
                                    "snapshot_id": ckpt.snapshot_id}
                                   for row in rows])
@@ -367,11 +529,17 @@ def _stale_reason(rows: list[dict], hashes: dict[str, str]) -> str | None:
         return f"its checkpoint {path} has changed since it was evaluated (retrained?)"
     if first.get("trained_on") != first["asset"]:
         return f"its checkpoint was trained on {first.get('trained_on')!r}, not on {first['asset']!r}"
+    if first.get("perception_mode") is None:
+        return "no perception mode recorded (evaluated by an older vmao); evaluate it again"
+    if len({r["perception_mode"] for r in rows}) > 1:
+        return "its rows come from more than one perception mode"
     return None
 
 
 def write_table(out: Path) -> tuple[Path, Path, list[str]]:
-    """Table 1 (robot x method x grasp order rows, one column per object) from the current cells in ``out``.
+    """Table 1 (robot x method x grasp order x perception mode rows, one column per object) from the
+    current cells in ``out``. Cells of different perception modes are different rows; the caption
+    names the modes the table holds.
 
     Cells accumulate, so a folder can hold cells of checkpoints that have since been retrained or
     removed; those (and cells whose checkpoint was trained on another asset) are left out and named,
@@ -391,34 +559,42 @@ def write_table(out: Path) -> tuple[Path, Path, list[str]]:
             stale.append((c.stem, reason))
             continue
         for r in rows:
-            groups.setdefault((r["robot"], r["method"], r["order"]), {}).setdefault(r["asset"], []).append(r["success"])
+            groups.setdefault((r["robot"], r["method"], r["order"], r["perception_mode"]), {}).setdefault(
+                r["asset"], []).append(r["success"])
         first = rows[0]
-        sources[(first["robot"], first["method"], first["order"], first["asset"])] = {
-            k: first[k] for k in ("checkpoint", "checkpoint_sha256", "checkpoint_step", "snapshot_id")}
+        sources[(first["robot"], first["method"], first["order"], first["perception_mode"], first["asset"])] = {
+            k: first[k] for k in ("perception", "depth_noise_m", "checkpoint", "checkpoint_sha256", "checkpoint_step",
+                                  "snapshot_id")}
         if first["asset"] not in assets:
             assets.append(first["asset"])
     assets.sort()
-    header = "| robot | method | grasp order | " + " | ".join(assets) + " |"
-    lines = ["# Success rate of manipulation (%, 95 % Wilson interval, runs)", "", header,
-             "|" + "---|" * (3 + len(assets))]
+    modes = sorted({key[3] for key in groups})
+    header = "| robot | method | grasp order | perception | " + " | ".join(assets) + " |"
+    lines = ["# Success rate of manipulation (%, 95 % Wilson interval, runs)", "",
+             f"Perception: {', '.join(modes) if modes else 'none'} ("
+             "estimated: part poses and joint values from ICP on fresh scans, the sampling mask from the posed "
+             "part models; oracle: the simulator's poses and the renderer's segmentation; "
+             "-depthXmm: Gaussian depth noise of X mm on the scans)", "", header,
+             "|" + "---|" * (4 + len(assets))]
     csv_rows = []
-    for (robot, method, order) in sorted(groups):
+    for (robot, method, order, mode) in sorted(groups):
         cells_txt = []
         for a in assets:
-            res = groups[(robot, method, order)].get(a)
+            res = groups[(robot, method, order, mode)].get(a)
             if not res:
                 cells_txt.append("")
                 continue
             k, n = sum(res), len(res)
             lo, hi = wilson_interval(k, n)
             cells_txt.append(f"{100 * k / n:.1f} [{100 * lo:.1f}, {100 * hi:.1f}] (n={n})")
-            csv_rows.append({"robot": robot, "method": method, "order": order, "asset": a, "runs": n,
-                             "successes": k, "rate": k / n, "wilson_low": lo, "wilson_high": hi,
-                             **sources[(robot, method, order, a)]})
-        lines.append(f"| {robot} | {method} | {order} | " + " | ".join(cells_txt) + " |")
+            csv_rows.append({"robot": robot, "method": method, "order": order, "perception_mode": mode, "asset": a,
+                             "runs": n, "successes": k, "rate": k / n, "wilson_low": lo, "wilson_high": hi,
+                             **sources[(robot, method, order, mode, a)]})
+        lines.append(f"| {robot} | {method} | {order} | {mode} | " + " | ".join(cells_txt) + " |")
     if csv_rows:
         lines += ["", "Checkpoints:", ""]
-        lines += [f"- {r['robot']} / {r['method']} / {r['order']} / {r['asset']}: {r['checkpoint']} (step "
+        lines += [f"- {r['robot']} / {r['method']} / {r['order']} / {r['perception_mode']} / {r['asset']}: "
+                  f"{r['checkpoint']} (step "
                   f"{r['checkpoint_step']}, sha256 {r['checkpoint_sha256'][:12]}, snapshot {r['snapshot_id']})"
                   for r in csv_rows]
     if stale:

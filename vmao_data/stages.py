@@ -13,10 +13,10 @@ Stage kinds and their settings (paths are relative to the work folder unless abs
   tag there (:mod:`vmao_data.records`), which is written only when asked (``PipelineConfig.record``)
 - ``train``: ``model`` (cvae | top1), ``steps``, ``batch``, ``seed``, ``lr``, ``out``, ``model_config``
   (ModelConfig fields), ``rollout_every``, ``rollout_episodes``, ``rollout_seed``,
-  ``rollout_estimator`` — trains on the last
+  ``rollout_perception`` — trains on the last
   tag stage's frozen version (rollouts on the last build-assets stage's assets)
-- ``evaluate``: ``asset``, ``robot``, ``arms``, ``order``, ``runs``, ``seed``, ``attempts``, ``estimator``,
-  ``out`` — evaluates the last train stage's checkpoint
+- ``evaluate``: ``asset``, ``robot``, ``arms``, ``order``, ``runs``, ``seed``, ``attempts``, ``perception``
+  (estimated | oracle), ``depth_noise``, ``out`` — evaluates the last train stage's checkpoint
 - ``view``: ``episode``, ``save`` — an .rrd of one episode of the last tagged dataset
 
 Context keys a stage reads: ``workdir``, ``outputs`` (earlier stages' outputs, in order),
@@ -259,7 +259,7 @@ def _train(st: dict, ctx: dict) -> dict:
                                for k, v in st.get("model_config", {}).items()})
     steps = st.get("steps", 200)
     rollouts = {k: st[k] for k in ("rollout_every", "rollout_episodes", "rollout_seed",
-                                         "rollout_estimator") if k in st}
+                                         "rollout_perception") if k in st}
     if rollouts.get("rollout_every", 0):
         rollouts["rollout_assets"] = Path(_last(ctx, "build-assets")["assets_dir"])
     ctx["progress"](0, steps)
@@ -288,11 +288,16 @@ def _train_summary(o: dict) -> dict:
 def _evaluate(st: dict, ctx: dict) -> dict:
     from vmao_data.evaluate import EvaluateConfig, evaluate
 
+    keys = ("asset", "robot", "arms", "order", "runs", "seed", "attempts", "perception", "depth_noise", "workers",
+            "scan_points", "scan_width", "scan_height")
+    unknown = set(st) - set(keys) - {"kind", "out"}
+    if unknown:
+        name = sorted(unknown)[0]
+        hint = " (renamed: perception = \"estimated\" | \"oracle\")" if name == "estimator" else ""
+        raise VmaoError(f"evaluate stage: unknown setting {name!r}{hint}")
     ckpt = _last(ctx, "train")["checkpoint"]
     assets = Path(_last(ctx, "build-assets")["assets_dir"])
     out = _path(ctx, st.get("out", "evaluation"))
-    keys = ("asset", "robot", "arms", "order", "runs", "seed", "attempts", "estimator", "workers", "scan_points",
-            "scan_width", "scan_height")
     cfg = EvaluateConfig(checkpoint=Path(ckpt), out=out, assets_dir=assets, **{k: st[k] for k in keys if k in st})
     ctx["progress"](0, cfg.runs)
     r = evaluate(cfg, on_run=ctx["progress"])

@@ -19,8 +19,9 @@ What a rollout runs on (:func:`plan_rollouts`):
   (``rollout_seed`` defaults to the evaluation's base seed, 1000, so the last rollout is the first
   runs of a default evaluation); a seed that equals any stored episode's scene seed (training or
   validation, success or not) is refused;
-- the pose estimator: ``rollout_estimator`` (ICP by default, as the evaluation; ``oracle`` for
-  scans too sparse for ICP); the evaluation's defaults for the rest (``attempts``).
+- the perception: ``rollout_perception`` (``estimated`` by default, as the evaluation: ICP on the
+  scans for sampling and for the controller; ``oracle`` for scans too sparse for ICP); the
+  evaluation's defaults for the rest (``attempts``, no depth noise).
 
 Training is not perturbed: the rollout runs inside ``torch.random.fork_rng`` with numpy's and
 Python's global RNG states restored and torch's thread count put back (the evaluation sets it to 1),
@@ -67,7 +68,7 @@ class RolloutPlan:
     seed: int  # evaluation base seed: scene r has seed trial_seed(seed, r)
     episodes: int
     scene_seeds: tuple[int, ...]
-    estimator: str  # icp | oracle
+    perception: str  # estimated | oracle
     scan_points: int
     scan_width: int
     scan_height: int
@@ -108,7 +109,7 @@ def plan_rollouts(cfg, ds) -> RolloutPlan:
                          f"--rollout-seed")
     return RolloutPlan(asset=c.asset, assets_dir=str(assets), robot=c.robot, arms=int(c.arms), order=c.order,
                        seed=int(cfg.rollout_seed), episodes=int(cfg.rollout_episodes), scene_seeds=seeds,
-                       estimator=cfg.rollout_estimator,
+                       perception=cfg.rollout_perception,
                        scan_points=int(c.scan_points),
                        scan_width=int(c.extra.get("scan_width", defaults.scan_width)),
                        scan_height=int(c.extra.get("scan_height", defaults.scan_height)))
@@ -144,7 +145,7 @@ def run_rollout(plan: RolloutPlan, checkpoint: Path, out: Path, step: int, recor
             r = evaluate(EvaluateConfig(checkpoint=Path(checkpoint), asset=plan.asset, out=folder,
                                         assets_dir=Path(plan.assets_dir), robot=plan.robot, arms=plan.arms,
                                         order=plan.order, runs=plan.episodes, seed=plan.seed, workers=1,
-                                        estimator=plan.estimator, scan_points=plan.scan_points,
+                                        perception=plan.perception, scan_points=plan.scan_points,
                                         scan_width=plan.scan_width, scan_height=plan.scan_height))
     except VmaoError as e:
         raise TrainError(f"rollout at step {step} ({folder}): {e}") from e

@@ -113,7 +113,7 @@ class TrainConfig:
     rollout_episodes: int = 2  # held-out scenes per rollout
     rollout_seed: int = 1000  # scene r has seed trial_seed(rollout_seed, r), as the evaluation's runs
     rollout_assets: Path = Path("out/assets")  # the built assets folder holding the dataset's asset
-    rollout_estimator: str = "icp"  # part poses from the scan (icp, the evaluation's default) or the oracle
+    rollout_perception: str = "estimated"  # as the evaluation's perception: estimated (default) | oracle
 
     def __post_init__(self):
         object.__setattr__(self, "out", Path(self.out))
@@ -135,8 +135,8 @@ class TrainConfig:
                 raise TrainError(f"{name} must be >= 1, got {getattr(self, name)}")
         if int(self.rollout_every) < 0:
             raise TrainError(f"rollout_every must be >= 0 (0: no rollouts), got {self.rollout_every}")
-        if self.rollout_estimator not in ("icp", "oracle"):
-            raise TrainError(f"unknown rollout_estimator {self.rollout_estimator!r} (one of icp, oracle)")
+        if self.rollout_perception not in ("estimated", "oracle"):
+            raise TrainError(f"unknown rollout_perception {self.rollout_perception!r} (one of estimated, oracle)")
         if int(self.rollout_episodes) < 1:
             raise TrainError(f"rollout_episodes must be >= 1, got {self.rollout_episodes}")
         for name in ("log_scenes", "log_codes"):

@@ -39,7 +39,7 @@ def test_wilson_interval():
 def test_table_counts_match_recorded_outcomes(catalog_assets, checkpoint, tmp_path):
     out = tmp_path / "evaluation"
     r = evaluate(EvaluateConfig(checkpoint=checkpoint, asset="pliers_b", out=out, assets_dir=catalog_assets,
-                                runs=2, attempts=2, estimator="oracle", scan_points=N, scan_width=160,
+                                runs=2, attempts=2, perception="oracle", scan_points=N, scan_width=160,
                                 scan_height=120))
     rows = pq.read_table(r.cell_parquet).to_pylist()
     episodes = sorted((out / "episodes" / r.cell).glob("run_*.json"))
@@ -48,8 +48,10 @@ def test_table_counts_match_recorded_outcomes(catalog_assets, checkpoint, tmp_pa
     assert [row["cause"] for row in rows] == [e["cause"] for e in recorded]
     assert r.successes == sum(e["success"] for e in recorded) == sum(row["success"] for row in rows)
     assert sum(r.causes.values()) == 2
+    assert r.cell == "sawyer__cvae__sequential__pliers_b__oracle"
+    assert {row["perception"] for row in rows} == {"oracle"} and {row["max_pose_estimate_error_m"] for row in rows} == {0.0}
     table = (out / "table.md").read_text()
-    assert "| sawyer | V-MAO | sequential |" in table
+    assert "| sawyer | V-MAO | sequential | oracle |" in table and "Perception: oracle (" in table
     assert f"{100 * r.successes / 2:.1f} [" in table and "(n=2)" in table
     first = json.loads(episodes[0].read_text())
     assert len(first["contacts"]) == 2 and first["attempts"] >= 1
@@ -79,13 +81,17 @@ def test_evaluate_refuses_zero_attempts_and_another_asset(catalog_assets, checkp
     assert not (tmp_path / "e" / "cells").exists()  # refused before any run
 
 
-def _cell(out, name, checkpoint, sha, asset="pliers_b", trained_on="pliers_b", method="V-MAO", wins=(True, False)):
+def _cell(out, name, checkpoint, sha, asset="pliers_b", trained_on="pliers_b", method="V-MAO", wins=(True, False),
+          mode="estimated"):
     import pyarrow as pa
 
     (out / "cells").mkdir(parents=True, exist_ok=True)
+    perception = {} if mode is None else {"perception": mode.split("-")[0], "perception_mode": mode,
+                                          "depth_noise_m": 0.002 if "depth" in mode else 0.0}
     rows = [{"run": i, "success": w, "cause": "success" if w else "no_path", "robot": "sawyer", "method": method,
              "order": "sequential", "asset": asset, "checkpoint": str(checkpoint), "checkpoint_step": 10,
-             "trained_on": trained_on, "snapshot_id": "SNAP", **({} if sha is None else {"checkpoint_sha256": sha})}
+             "trained_on": trained_on, "snapshot_id": "SNAP", **perception,
+             **({} if sha is None else {"checkpoint_sha256": sha})}
             for i, w in enumerate(wins)]
     pq.write_table(pa.Table.from_pylist(rows), out / "cells" / f"{name}.parquet")
 
@@ -106,19 +112,31 @@ def test_write_table_leaves_out_stale_cells_and_names_them(tmp_path):
     _cell(out, "sawyer__cvae__parallel__pliers_b", tmp_path / "gone.pt", "0" * 64)
     _cell(out, "sawyer__cvae__sequential__pliers_a", current, sha256_file(current), asset="pliers_a")
     _cell(out, "sawyer__cvae__parallel__pliers_a", current, None, asset="pliers_a", trained_on="pliers_a")
+    _cell(out, "sawyer__cvae__sequential__pliers_b__oracle", current, sha256_file(current), wins=(True,), mode="oracle")
+    _cell(out, "sawyer__cvae__sequential__pliers_b__estimated-depth2mm", current, sha256_file(current), wins=(False,),
+          mode="estimated-depth2mm")
+    _cell(out, "sawyer__top1__parallel__pliers_b__old", other, sha256_file(other), mode=None)
     md, csv, stale = write_table(out)
     assert sorted(stale) == ["sawyer__cvae__parallel__pliers_a", "sawyer__cvae__parallel__pliers_b",
-                             "sawyer__cvae__sequential__laptop_c", "sawyer__cvae__sequential__pliers_a"]
+                             "sawyer__cvae__sequential__laptop_c", "sawyer__cvae__sequential__pliers_a",
+                             "sawyer__top1__parallel__pliers_b__old"]
     table = md.read_text()
     header = next(line for line in table.splitlines() if line.startswith("| robot"))
-    assert header == "| robot | method | grasp order | pliers_b |"  # no column for stale-only assets
-    assert "| sawyer | V-MAO | sequential | 66.7 [" in table and "(n=3)" in table
-    assert "| sawyer | Top-1 Point | sequential | 0.0 [" in table and "parallel |" not in table.split("Checkpoints")[0]
+    assert header == "| robot | method | grasp order | perception | pliers_b |"  # no column for stale-only assets
+    assert "Perception: estimated, estimated-depth2mm, oracle (" in table
+    # each perception mode its own row, never merged into another's
+    assert "| sawyer | V-MAO | sequential | estimated | 66.7 [" in table and "(n=3)" in table
+    assert "| sawyer | V-MAO | sequential | oracle | 100.0 [" in table
+    assert "| sawyer | V-MAO | sequential | estimated-depth2mm | 0.0 [" in table
+    assert "| sawyer | Top-1 Point | sequential | estimated | 0.0 [" in table
+    assert "parallel |" not in table.split("Checkpoints")[0]
     assert "has changed since it was evaluated" in table and "no longer exists" in table
     assert "trained on 'pliers_b', not on 'pliers_a'" in table and "no checkpoint hash recorded" in table
+    assert "no perception mode recorded" in table
     rows = pacsv_rows(csv)
-    assert [(r["method"], r["runs"], r["successes"], r["checkpoint"]) for r in rows] == [
-        ("Top-1 Point", 1, 0, str(other)), ("V-MAO", 3, 2, str(current))]
+    assert [(r["method"], r["perception_mode"], r["runs"], r["successes"], r["checkpoint"]) for r in rows] == [
+        ("Top-1 Point", "estimated", 1, 0, str(other)), ("V-MAO", "estimated", 3, 2, str(current)),
+        ("V-MAO", "estimated-depth2mm", 1, 0, str(current)), ("V-MAO", "oracle", 1, 1, str(current))]
 
 
 def pacsv_rows(path):
@@ -137,16 +155,16 @@ def test_a_failure_after_execution_is_not_retried(catalog_assets, checkpoint, tm
     real = control.run_episode
     calls = []
 
-    def later_group_fails(scene, contacts, cfg, observer=None, before_group=None):
+    def later_group_fails(scene, contacts, cfg, observer=None, before_group=None, perception=None):
         # the real episode (its arms move), reported as if its last group found no path afterwards
-        out = real(scene, contacts, cfg, observer, before_group)
+        out = real(scene, contacts, cfg, observer, before_group, perception)
         calls.append(moved_before_failure(out))
         out.cause, out.success = "no_path", False
         return out
 
     monkeypatch.setattr(control, "run_episode", later_group_fails)
     r = evaluate(EvaluateConfig(checkpoint=checkpoint, asset="pliers_b", out=tmp_path / "e", assets_dir=catalog_assets,
-                                runs=1, attempts=3, estimator="oracle", scan_points=N, scan_width=160,
+                                runs=1, attempts=3, perception="oracle", scan_points=N, scan_width=160,
                                 scan_height=120))
     row = pq.read_table(r.cell_parquet).to_pylist()[0]
     assert calls == [True] and row["attempts"] == 1 and row["cause"] == "no_path" and r.successes == 0
@@ -168,7 +186,7 @@ def test_a_later_group_draws_on_a_fresh_scan_of_the_scene_it_meets(catalog_asset
     from vmao_model.checkpoint import load_model
 
     cfg = EvaluateConfig(checkpoint=checkpoint, asset="pliers_b", out=tmp_path, assets_dir=catalog_assets,
-                         estimator="oracle", scan_points=N, scan_width=160, scan_height=120)
+                         perception="oracle", scan_points=N, scan_width=160, scan_height=120)
     seed = trial_seed(1000, 0)
     scene = build_scene(SceneConfig(asset="pliers_b", assets_dir=catalog_assets, seed=seed))
     sampler = _GroupSampler(cfg, scene, load_model(checkpoint), seed)
@@ -192,3 +210,63 @@ def test_a_later_group_draws_on_a_fresh_scan_of_the_scene_it_meets(catalog_asset
     (arm, (contact, scan_index)), = sampler.drawn.items()
     assert scan_index == 1 and contact.part != root and contacts[arm].part == contact.part
     assert second.part[contact.index1] == contact.part and second.part[contact.index2] == contact.part
+
+
+def test_estimated_perception_closed_loop(catalog_assets, checkpoint, tmp_path):
+    """The default perception: poses and joints from ICP on fresh scans for sampling and for the
+    controller, the sampling mask from the posed models; the cell and the table name the mode."""
+    out = tmp_path / "evaluation"
+    r = evaluate(EvaluateConfig(checkpoint=checkpoint, asset="pliers_b", out=out, assets_dir=catalog_assets,
+                                runs=2, attempts=2, scan_points=512, scan_width=240, scan_height=180))
+    assert EvaluateConfig(checkpoint=checkpoint, asset="a", out=out).perception == "estimated"
+    assert r.cell == "sawyer__cvae__sequential__pliers_b__estimated"
+    assert (out / "cells" / f"{r.cell}.parquet").is_file() and (out / "episodes" / r.cell).is_dir()
+    rows = pq.read_table(r.cell_parquet).to_pylist()
+    assert [row["perception_mode"] for row in rows] == ["estimated"] * 2 and r.runs == 2
+    table = (out / "table.md").read_text()
+    assert "| sawyer | V-MAO | sequential | estimated |" in table and "Perception: estimated (" in table
+    for row, p in zip(rows, sorted((out / "episodes" / r.cell).glob("run_*.json"))):
+        run = json.loads(p.read_text())
+        assert run["perception"] == "estimated" and run["outcome"]["cause"] == row["cause"]
+        if row["cause"] == "perception_failed":
+            continue
+        # the controller estimated the object afresh at phase boundaries, beyond the scans drawn on
+        assert row["perception_scans"] > row["scans"] >= 1
+        reasons = [e["reason"] for e in run["pose_estimates"]]
+        assert reasons[0] == "draw" and "group 0" in reasons
+        translation = [t for e in run["pose_estimates"] for t in e["translation_m"]]
+        assert 0 < max(translation) < 0.01  # an estimate (never the truth), within a centimetre
+        assert row["max_pose_estimate_error_m"] == pytest.approx(max(translation))
+        z = np.load(out / "episodes" / r.cell / run["probability"])
+        on_object = z["part"] >= 0
+        agree = (z["sampled_part"][on_object] == z["part"][on_object]).mean()
+        assert agree > 0.9 and z["sampled_part"].shape == z["part"].shape  # the mask's labels: not the renderer's
+
+
+def test_evaluate_cli_perception_and_depth_noise_options(catalog_assets, checkpoint, tmp_path):
+    res = CliRunner().invoke(app, ["evaluate", "--checkpoint", str(checkpoint), "--asset", "pliers_b", "--perception",
+                                   "icp", "--out", str(tmp_path / "e"), "--assets", str(catalog_assets)])
+    assert res.exit_code == 2 and "unknown --perception 'icp'" in res.output and "estimated, oracle" in res.output
+    res = CliRunner().invoke(app, ["evaluate", "--checkpoint", str(checkpoint), "--asset", "pliers_b",
+                                   "--depth-noise", "-0.01", "--out", str(tmp_path / "e"), "--assets",
+                                   str(catalog_assets)])
+    assert res.exit_code == 2 and "--depth-noise must be" in res.output
+    res = CliRunner().invoke(app, ["evaluate", "--checkpoint", str(checkpoint), "--asset", "pliers_b", "--runs", "1",
+                                   "--attempts", "1", "--perception", "oracle", "--depth-noise", "0.002",
+                                   "--scan-points", str(N), "--out", str(tmp_path / "e"), "--assets",
+                                   str(catalog_assets), "--json"])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.output)["cell"] == "sawyer__cvae__sequential__pliers_b__oracle-depth2mm"
+    row = pq.read_table(tmp_path / "e" / "cells" / "sawyer__cvae__sequential__pliers_b__oracle-depth2mm.parquet"
+                        ).to_pylist()[0]
+    assert row["depth_noise_m"] == 0.002 and row["perception"] == "oracle"
+    assert "oracle-depth2mm" in (tmp_path / "e" / "table.md").read_text()
+
+
+def test_the_evaluate_stage_refuses_an_unknown_setting():
+    """A pipeline file's old ``estimator`` key is refused with its new name, not silently ignored."""
+    from vmao_data.errors import VmaoError
+    from vmao_data.stages import _evaluate
+
+    with pytest.raises(VmaoError, match="unknown setting 'estimator' .renamed: perception"):
+        _evaluate({"kind": "evaluate", "estimator": "icp"}, {"outputs": []})

@@ -534,7 +534,7 @@ def test_view_replays_a_run_the_evaluator_wrote(tiny, catalog_assets, tmp_path):
     ckpt = _tiny_checkpoint(tmp_path / "tiny.pt", tiny["snapshot"])
     out = tmp_path / "evaluation"
     evaluate(EvaluateConfig(checkpoint=ckpt, asset="pliers_b", out=out, assets_dir=catalog_assets, runs=1,
-                            attempts=1, estimator="oracle", scan_points=256, scan_width=160, scan_height=120))
+                            attempts=1, perception="oracle", scan_points=256, scan_width=160, scan_height=120))
     stored = json.loads(next((out / "episodes").glob("*/run_0000.json")).read_text())
     rrd = tmp_path / "run0.rrd"
     res = _json(CliRunner().invoke(app, ["view", "--evaluation", str(out), "--run", "0", "--assets",

@@ -51,7 +51,7 @@ def dataset(assets, tmp_path_factory):
 def config(dataset, out, assets, **kw) -> TrainConfig:
     base = dict(dataset=dataset, out=out, model="cvae", steps=4, batch=2, lr=3e-3, val_fraction=0.25, val_every=2,
                 checkpoint_every=100, log_scenes=1, log_codes=2, model_config=TINY, rollout_every=2,
-                rollout_episodes=1, rollout_assets=assets, rollout_estimator="oracle")
+                rollout_episodes=1, rollout_assets=assets, rollout_perception="oracle")
     return TrainConfig(**{**base, **kw})
 
 

@@ -23,7 +23,7 @@ class ViewConfig:
     episode: int | None = None
     evaluation: Path | None = None  # an evaluation folder (DIR/episodes/CELL/run_XXXX.json), or a cell folder
     run: int | None = None
-    cell: str | None = None  # ROBOT__METHOD__ORDER__ASSET, when several cells hold the run
+    cell: str | None = None  # ROBOT__METHOD__ORDER__ASSET__MODE, when several cells hold the run
     cause: str | None = None  # with dataset: record the first `first` episodes of this cause
     first: int = 4
     checkpoint: Path | None = None  # a .pt file or run folder: log its probability map on the scan

@@ -18,7 +18,7 @@ the replay bit-exact; a point that matches neither is used as converted, and a n
 
 Evaluation run (``--evaluation DIR --run I [--cell CELL]``): the run file the evaluator
 (:mod:`vmao_data.evaluate`) writes, ``DIR/episodes/CELL/run_{I:04d}.json`` with CELL =
-``ROBOT__METHOD__ORDER__ASSET`` (``--cell`` only when several cells hold run I; also accepted:
+``ROBOT__METHOD__ORDER__ASSET__MODE`` (``--cell`` only when several cells hold run I; also accepted:
 ``DIR/episodes/run_{I:04d}.json``, and DIR being a cell folder itself)::
 
     {
@@ -177,7 +177,7 @@ def from_dataset(cfg: ViewConfig, ds=None) -> Episode:
 
 def run_file(evaluation: Path, run: int, cell: str | None = None) -> Path:
     """The run file of run ``run``: ``DIR/episodes/CELL/run_XXXX.json`` (the evaluator's layout, CELL =
-    ``ROBOT__METHOD__ORDER__ASSET``; found by itself when only one cell holds that run), or
+    ``ROBOT__METHOD__ORDER__ASSET__MODE``; found by itself when only one cell holds that run), or
     ``DIR/episodes/run_XXXX.json``, or ``DIR/run_XXXX.json`` (DIR is a cell folder)."""
     folder = Path(evaluation)
     if not folder.is_dir():
