@@ -545,3 +545,21 @@ def test_view_replays_a_run_the_evaluator_wrote(tiny, catalog_assets, tmp_path):
     assert len(res["scans"]) == stored["scans"]  # every scan the run took, re-taken in the replay
     _verify(rrd)
     assert EXPECTED | {"/world/probability/finger1", "/world/probability/finger2"} <= _entities(rrd)
+
+
+def test_view_replays_an_estimated_perception_run_with_its_perception(tiny, catalog_assets, tmp_path):
+    """A run the controller made on ICP estimates is replayed on the same estimates: the same cause
+    and the stored scans (mesh points at the estimated poses) re-taken bit for bit."""
+    from vmao_data.evaluate import EvaluateConfig, evaluate
+
+    ckpt = _tiny_checkpoint(tmp_path / "tiny.pt", tiny["snapshot"])
+    out = tmp_path / "evaluation"
+    evaluate(EvaluateConfig(checkpoint=ckpt, asset="pliers_b", out=out, assets_dir=catalog_assets, runs=1,
+                            attempts=1, perception="estimated", scan_points=512, scan_width=240, scan_height=180))
+    stored = json.loads(next((out / "episodes").glob("*__estimated/run_0000.json")).read_text())
+    assert stored["perception"] == "estimated"
+    res = _json(CliRunner().invoke(app, ["view", "--evaluation", str(out), "--run", "0", "--assets",
+                                         str(catalog_assets), "--save", str(tmp_path / "run0.rrd"), "--json",
+                                         "--video-fps", "0"]))
+    assert res["replayed_cause"] == res["stored_cause"] == stored["outcome"]["cause"] and res["cause_matches"]
+    assert res["scan_reproduced"] is True and len(res["scans"]) == stored["scans"]

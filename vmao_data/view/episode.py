@@ -27,7 +27,10 @@ Entities as in :mod:`vmao_data.audit`, world frame, timeline ``sim_time`` (secon
   when none is stored; past the first for a version-1 dataset or a one-scan evaluation file). The
   replay scans the simulated state again before each later group (``run_episode(...,
   before_group=...)``, the first scan's settings); ``scan_reproduced`` says whether every stored
-  scan was re-taken bit for bit (``scans`` in the result: each scan's time, origin and check).
+  scan was re-taken bit for bit (``scans`` in the result: each scan's time, origin and check). An
+  evaluation run made with ``perception = estimated`` is replayed with it (the evaluator's scans,
+  ICP estimates and their depth noise, for the controller and for the scans logged), others with
+  the oracle.
   With each scan g, at the same times: ``world/contacts/arm{k}`` (finger 1 red, finger 2 blue) for
   the arms whose contacts index scan g (``contact_scan``), at the parts' poses of that scan;
   ``world/probability/...`` (a stored map, and/or, with ``--checkpoint``, the model's map decoded on
@@ -283,20 +286,46 @@ def _view(cfg: ViewConfig, ep: Episode, recording_id: str | None, name: str | No
 
     # scans: the initial state's (and camera images), then, in the replay, one before each later group
     try:
-        sc = ScanConfig(**{**ep.scan_settings, "keep_images": cfg.cameras})
+        sc = ScanConfig(**{**ep.scan_settings, "keep_images": cfg.cameras, "depth_noise": ep.depth_noise})
     except TypeError as e:
         raise ViewError(f"scan settings: {e}") from None
+    # An evaluation run with estimated perception is replayed with it: the evaluator's scans and ICP
+    # estimates (the controller's and the ones the groups drew on), not the simulator's truth.
+    sampler = perception = None
+    if ep.perception == "estimated":
+        from vmao_data.evaluate import EvaluateConfig, ScanPerception, _GroupSampler
+
+        sampler = _GroupSampler(EvaluateConfig(checkpoint=Path("."), asset=ep.asset, out=Path("."),
+                                               assets_dir=ep.assets_dir, perception="estimated",
+                                               depth_noise=ep.depth_noise, scan_points=sc.n_points,
+                                               scan_width=sc.width, scan_height=sc.height), scene, None, ep.scene_seed)
+        sampler.scan_cfg = sc
+        perception = ScanPerception(sampler)
     initial = scene.initial.part_poses if ep.initial_poses is None else ep.initial_poses
     goal = scene.goal.part_poses if ep.goal_poses is None else ep.goal_poses
     seconds = {"later_scans": 0.0}
-    with contextlib.closing(RGBDRenderer(scene.model, sc.width, sc.height)) as renderer:
-        rebuilt, times = [scan_scene(scene, sc, renderer=renderer)], [0.0]  # [G'] scans, sim_time of each
+    def rescan(data, renderer, reason):
+        if sampler is None:
+            return scan_scene(scene, sc, data=data, renderer=renderer)
+        from vmao_data.control import EpisodeFailure
+        from vmao_data.evaluate import PerceptionFailed
+
+        try:
+            return sampler.observe(data, reason).scan
+        except PerceptionFailed as e:
+            if data is None:
+                raise ViewError(f"the initial scan cannot be estimated again: {e}") from None
+            raise EpisodeFailure("perception_failed", str(e)) from None
+
+    with contextlib.closing(RGBDRenderer(scene.model, sc.width, sc.height)) as renderer, \
+            contextlib.closing(sampler or _Nothing()):
+        rebuilt, times = [rescan(None, renderer, "draw")], [0.0]  # [G'] scans, sim_time of each
 
         def before_group(sim, g, group):
             """Scan the scene group ``g`` meets (the earlier groups' parts lifted); contacts stay."""
             t = time.perf_counter()
             times.append(float(sim.d.time))
-            rebuilt.append(scan_scene(scene, sc, data=sim.d, renderer=renderer))
+            rebuilt.append(rescan(sim.d, renderer, f"group {g}"))
             seconds["later_scans"] += time.perf_counter() - t
             return {k: drawn[k] for k in group if k in drawn} or None
 
@@ -311,7 +340,8 @@ def _view(cfg: ViewConfig, ep: Episode, recording_id: str | None, name: str | No
         replayed, outcome = None, None
         try:
             if cfg.replay:
-                outcome = run_episode(scene, contacts, episode_cfg, observer=recorder, before_group=before_group)
+                outcome = run_episode(scene, contacts, episode_cfg, observer=recorder, before_group=before_group,
+                                      perception=perception)
             contacts = [drawn.get(k, c) for k, c in enumerate(contacts)]  # as executed, for what is logged
         finally:
             t0 = time.perf_counter()
@@ -520,3 +550,10 @@ def _failure_lines(replayed: dict) -> list[str]:
     out += ["", "| t (s) | phase | |", "|---|---|---|"]
     out += [f"| {e['time']:.2f} | {e['phase']} | {e['detail']} |" for e in replayed["events"]]
     return out
+
+
+class _Nothing:
+    """Nothing to close."""
+
+    def close(self) -> None:
+        pass

@@ -32,6 +32,8 @@ Evaluation run (``--evaluation DIR --run I [--cell CELL]``): the run file the ev
          "anticipated": {"finger1": [x, y, z], "finger2": [x, y, z]}}, ...],  # optional, see below
       "outcome": {"success": false, "cause": "no_path", "detail": "..."},
       "probability": "run_0003.npz",     # optional: relative to the run file's folder, or to DIR
+      "perception": "estimated",         # optional (default oracle): the controller's perception, replayed
+      "depth_noise_m": 0.0,              # optional (default 0): the scans' depth noise
       # optional (other keys, e.g. "run", "attempts", are ignored):
       "episode": {"seed": 7, ...},       # EpisodeConfig overrides (default: order and seed above)
       "scan": {"width": 320, "height": 240, "n_points": 2048},  # how the scan was made
@@ -108,6 +110,8 @@ class Episode:
     scans: list[StoredScan] = dataclasses.field(default_factory=list)  # [G] taken, group order; [] none stored
     snapshot_id: str | None = None
     asset_manifest: str | None = None  # sha256 of the asset manifest the episode was made with
+    perception: str = "oracle"  # the controller's perception (evaluation runs: estimated | oracle)
+    depth_noise: float = 0.0  # m, the scans' depth noise
     notes: list = dataclasses.field(default_factory=list)
 
     # The first scan's arrays (None without a stored scan), for callers that draw one scan.
@@ -272,7 +276,13 @@ def from_evaluation(cfg: ViewConfig) -> Episode:
     if not isinstance(d.get("scan") or {}, dict) or not isinstance(d.get("episode") or {}, dict):
         raise ViewError(f"{path}: 'scan' and 'episode' must be JSON objects")
     episode = {"order": d["order"], "seed": seed, **(d.get("episode") or {})}
+    perception, noise = d.get("perception", "oracle"), d.get("depth_noise_m", 0.0)
+    if perception not in ("estimated", "oracle"):
+        raise ViewError(f"{path}: 'perception' must be 'estimated' or 'oracle', got {perception!r}")
+    if not isinstance(noise, (int, float)) or isinstance(noise, bool) or not noise >= 0:
+        raise ViewError(f"{path}: 'depth_noise_m' must be a number >= 0, got {noise!r}")
     ev = Episode(
+        perception=perception, depth_noise=float(noise),
         source="evaluation",
         info={"evaluation": str(cfg.evaluation), "run": int(cfg.run), "file": str(path), "seed": seed,
               "asset": d["asset"], "robot": d["robot"], "arms": arms, "order": d["order"]},
