@@ -13,7 +13,9 @@ Perception (``EvaluateConfig.perception``, ``--perception``), what the run knows
   qpos (root pose, joint values from the relative part poses, ``control.perception``) and its part
   poses by forward kinematics from it. The controller uses them (:class:`ScanPerception`): a fresh
   scan and estimate before each group plans, before each move, before each corrective move, and
-  every ``TRACK_PERIOD`` s while an approach closes on a part that does not rest on the table.
+  as an approach to a part that does not rest on the table starts (and every ``track_period`` s
+  during it, when set: off by default — on pliers_b, Sawyer, sequential, seeds 0-7, rescans at
+  4 Hz during the approach added 6 scans per episode, +55 % CPU, and changed no outcome).
   The sampling mask is the affordance of the posed part models (``scan.model_labels``: each point
   takes the part and affordance of the nearest canonical point within 5 mm), not the renderer's
   segmentation. A scan whose parts cannot be registered ends the run as ``perception_failed``.
@@ -68,7 +70,6 @@ from vmao_data.manifest import code_version, save_npz
 
 METHODS = {"cvae": "V-MAO", "top1": "Top-1 Point"}
 PERCEPTIONS = ("estimated", "oracle")
-TRACK_PERIOD = 0.25  # s of simulated time between rescans while an approach closes on a hanging part
 MASK_WITHIN = 0.005  # m: a scan point farther from every posed part model is not on the object
 
 
@@ -91,6 +92,7 @@ class EvaluateConfig:
     attempts: int = 5  # samples per run when the grasp cannot be planned
     perception: str = "estimated"  # estimated | oracle (see the module docstring)
     depth_noise: float = 0.0  # m, Gaussian noise on each rendered depth of the scans (0: none)
+    track_period: float = 0.0  # s between rescans while approaching a hanging part (0: at its start only)
     workers: int = 1
     scan_points: int = 2048
     scan_width: int = 320
@@ -164,17 +166,19 @@ class Observation:
     part: np.ndarray  # [N] i2 the part labels the sampling mask uses
     affordance: np.ndarray  # [N] bool the affordance labels the sampling mask uses
 
-    def errors(self, part_names) -> dict:
-        """Translation (m) and rotation (deg) error per part, joint error (deg or m) per joint, against
-        the truth recorded in the scan."""
+    def errors(self, part_names, cloud) -> dict:
+        """Per part the translation (m, of the body origin), rotation (deg) and ADD (m, mean distance
+        of the canonical ``cloud``'s points) error, per joint |error| (rad or m), against the truth
+        recorded in the scan."""
         from vmao_data.pose_estimation import pose_errors
 
         truth = {n: self.scan.part_poses[i] for i, n in enumerate(part_names)}
-        e = pose_errors({n: self.poses[i] for i, n in enumerate(part_names)}, truth)
+        e = pose_errors({n: self.poses[i] for i, n in enumerate(part_names)}, truth, cloud, tuple(part_names))
         joints = np.abs(self.qpos[7:] - np.asarray(self.scan.joints, float))
         return {"time": self.time, "reason": self.reason,
                 "translation_m": [e[n]["translation_m"] for n in part_names],
                 "rotation_deg": [e[n]["rotation_deg"] for n in part_names],
+                "add_m": [e[n]["add_m"] for n in part_names],
                 "joint_error": [float(v) for v in joints]}
 
 
@@ -204,7 +208,7 @@ class _GroupSampler:
                                    depth_noise=cfg.depth_noise)
         self.estimator = ICPEstimator() if self.estimated else OracleEstimator()
         self.geometry = ObjectGeometry(scene)
-        self.cloud = CanonicalCloud.load(scene.asset) if self.estimated else None
+        self.cloud = CanonicalCloud.load(scene.asset)  # the mask's posed models; the estimates' ADD
         self.width = grasp_width_of(scene.asset)
         self.max_rise = on_table_rise(scene.asset)
         self.renderer = RGBDRenderer(scene.model, cfg.scan_width, cfg.scan_height)
@@ -348,10 +352,10 @@ class ScanPerception:
     scan of the simulation (never changed) and the run's ICP estimate on it."""
 
     live = False
-    track_period = TRACK_PERIOD
 
     def __init__(self, sampler: _GroupSampler):
         self.sampler = sampler
+        self.track_period = sampler.cfg.track_period or None
 
     def object_qpos(self, sim, reason: str) -> np.ndarray:
         from vmao_data.control import EpisodeFailure
@@ -406,8 +410,9 @@ def _run_one(cfg: EvaluateConfig, r: int, cell_dir: Path) -> dict:
         sampler.close()
     scans = sampler.scans
     anticipated, contacts = contacts, sampler.executed(contacts)
-    errors = [o.errors(scene.part_names) for o in sampler.observations]
+    errors = [o.errors(scene.part_names, sampler.cloud) for o in sampler.observations]
     translation = [e for o in errors for e in o["translation_m"]]
+    add = [e for o in errors for e in o["add_m"]]
     stem = cell_dir / f"run_{r:04d}"
     N = cfg.scan_points
 
@@ -422,7 +427,7 @@ def _run_one(cfg: EvaluateConfig, r: int, cell_dir: Path) -> dict:
              probability=stacked(sampler.maps, (N, 2), np.float32))
     (stem.with_suffix(".json")).write_text(json.dumps({
         "asset": cfg.asset, "robot": cfg.robot, "arms": cfg.arms, "order": cfg.order, "seed": seed, "run": r,
-        "perception": cfg.perception, "depth_noise_m": cfg.depth_noise,
+        "perception": cfg.perception, "depth_noise_m": cfg.depth_noise, "track_period_s": cfg.track_period,
         "contacts": [{"part": scene.part_names[c.part], "finger1": list(map(float, c.finger1)),
                       "finger2": list(map(float, c.finger2)), "scan": g,
                       # what the planner anticipated for this arm until its own scan (the earlier
@@ -440,6 +445,7 @@ def _run_one(cfg: EvaluateConfig, r: int, cell_dir: Path) -> dict:
             "max_part_error_m": float(outcome.part_errors[:, 0].max()),
             "max_pose_estimate_error_m": max(translation, default=float("nan")),
             "mean_pose_estimate_error_m": float(np.mean(translation)) if translation else float("nan"),
+            "max_pose_estimate_add_m": max(add, default=float("nan")),
             "sim_seconds": outcome.sim_seconds, "wall_seconds": outcome.wall_seconds}
 
 
@@ -456,6 +462,8 @@ def evaluate(cfg: EvaluateConfig, on_run: Callable[[int, int], None] | None = No
         raise VmaoError(f"--attempts must be at least 1 (contact samples per run), got {cfg.attempts}")
     if cfg.perception not in PERCEPTIONS:
         raise VmaoError(f"unknown --perception {cfg.perception!r}; one of {', '.join(PERCEPTIONS)}")
+    if not (cfg.track_period >= 0.0 and math.isfinite(cfg.track_period)):
+        raise VmaoError(f"track_period must be >= 0 seconds (0: no rescans during an approach), got {cfg.track_period}")
     if not (cfg.depth_noise >= 0.0 and math.isfinite(cfg.depth_noise)):
         raise VmaoError(f"--depth-noise must be a standard deviation >= 0 in metres, got {cfg.depth_noise}")
     ckpt = load_checkpoint(cfg.checkpoint)

@@ -16,7 +16,8 @@ Stage kinds and their settings (paths are relative to the work folder unless abs
   ``rollout_perception`` — trains on the last
   tag stage's frozen version (rollouts on the last build-assets stage's assets)
 - ``evaluate``: ``asset``, ``robot``, ``arms``, ``order``, ``runs``, ``seed``, ``attempts``, ``perception``
-  (estimated | oracle), ``depth_noise``, ``out`` — evaluates the last train stage's checkpoint
+  (estimated | oracle), ``depth_noise``, ``track_period``, ``out`` — evaluates the last train stage's
+  checkpoint
 - ``view``: ``episode``, ``save`` — an .rrd of one episode of the last tagged dataset
 
 Context keys a stage reads: ``workdir``, ``outputs`` (earlier stages' outputs, in order),
@@ -288,8 +289,8 @@ def _train_summary(o: dict) -> dict:
 def _evaluate(st: dict, ctx: dict) -> dict:
     from vmao_data.evaluate import EvaluateConfig, evaluate
 
-    keys = ("asset", "robot", "arms", "order", "runs", "seed", "attempts", "perception", "depth_noise", "workers",
-            "scan_points", "scan_width", "scan_height")
+    keys = ("asset", "robot", "arms", "order", "runs", "seed", "attempts", "perception", "depth_noise",
+            "track_period", "workers", "scan_points", "scan_width", "scan_height")
     unknown = set(st) - set(keys) - {"kind", "out"}
     if unknown:
         name = sorted(unknown)[0]

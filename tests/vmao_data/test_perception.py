@@ -123,11 +123,13 @@ def test_an_estimating_perception_is_asked_at_phase_boundaries_only(pliers):
     correction (and while approaching the hanging part, at its low rate), not every period; the
     outcome is measured on the simulated object."""
     p = Offset([0.003, 0.0, 0.0])
-    p.track_period = 0.25
+    p.track_period = 0.25  # the evaluation's default is none (at the approach's start only)
     out = run_episode(pliers, demo_contacts(pliers, 0, "sequential"), EpisodeConfig(order="sequential", seed=SEED),
                       perception=p)
     reasons = [r for _, r, _, _ in out.perceptions]
-    assert reasons[:3] == ["group 0", "lift", "group 1"] and "move" in reasons
+    # the second group's approach closes on the hanging part: a rescan as it starts, then at 4 Hz
+    assert reasons[:4] == ["group 0", "lift", "group 1", "approach"] and reasons.count("approach") == 1
+    assert "move" in reasons and "correction" in reasons[reasons.index("move"):]
     assert reasons == p.calls
     periods = out.sim_steps // EpisodeConfig().control_every
     assert len(reasons) < 20 < periods / 50  # no rescan per control period
@@ -203,3 +205,25 @@ def test_the_estimated_mask_comes_from_the_posed_models_not_the_segmentation(pli
     assert (part[~on_object] == -1).mean() > 0.9  # table points are off every posed model
     for i in range(len(pliers.part_names)):
         assert (aff & (part == i)).sum() > 20  # each part keeps an affordance region to sample in
+
+
+def test_the_evaluations_estimates_are_deterministic(pliers, tmp_path):
+    """Two samplers (ICP on the same noisy scan of the same state) give the same bits."""
+    from pathlib import Path
+
+    from vmao_data.evaluate import EvaluateConfig, _GroupSampler
+
+    cfg = EvaluateConfig(checkpoint=Path("unused"), asset="pliers_b", out=tmp_path, depth_noise=0.002,
+                         scan_points=1024, scan_width=240, scan_height=180)
+    obs = []
+    for _ in range(2):
+        s = _GroupSampler(cfg, pliers, None, SEED)
+        try:
+            obs.append(s.observe())
+        finally:
+            s.close()
+    a, b = obs
+    assert a.qpos.tobytes() == b.qpos.tobytes() and a.scan.xyz.tobytes() == b.scan.xyz.tobytes()
+    assert a.part.tobytes() == b.part.tobytes() and a.affordance.tobytes() == b.affordance.tobytes()
+    e = a.errors(pliers.part_names, s.cloud)
+    assert 0 < max(e["add_m"]) < 0.01 and max(e["rotation_deg"]) < 10  # 2 mm of depth noise, 1024 points

@@ -4,7 +4,8 @@ check that both fingers hold the part.
 Execution: each arm follows its joint path to the pre-grasp pose (one arm after the other, in
 planning order), then the group approaches together with OSC along the approach axis, the targets
 following the part's perceived pose (a part that hangs from a lifted one may swing: an estimating
-perception rescans it every ``track_period``, see ``EpisodeSim.track``), closes, and is checked:
+perception rescans it as the approach starts, and every ``track_period`` if it has one, see
+``EpisodeSim.track``), closes, and is checked:
 every finger must touch the part and no other part of the object.
 """
 
@@ -32,9 +33,10 @@ def execute_grasps(sim: EpisodeSim, group: list[int], contacts: list[ContactTupl
         sim.follow_joint_path(k, *timed_path(plans[k].path, cfg.arm_speed * sim.arms[k].speed_scale))
         sim.targets[k] = matmul(sim.perceived_part_poses()[plans[k].part], plans[k].pre_in_part)
         sim.converge([k])
+    parts = [p.part for p in plans.values()]
+    sim.track(parts, start=True)
     sim.mark("approach", ",".join(f"arm{k}" for k in group))
     n = max(1, int(cfg.approach_seconds / sim.dt))
-    parts = [p.part for p in plans.values()]
     for i in range(1, n + 1):
         sim.track(parts)
         poses = sim.perceived_part_poses()

@@ -190,13 +190,16 @@ class EpisodeSim:
         self.perceived_at = float(self.d.time)
         self.perceptions.append((self.perceived_at, reason, q.copy(), self.d.qpos[adr].copy()))
 
-    def track(self, parts: list[int]) -> None:
-        """During an approach: estimate again when ``track_period`` s have passed since the last
-        estimate and one of ``parts`` does not rest on the table (it may swing). Oracle: live."""
-        period = self.perception.track_period
-        if self.perception.live or not period or self.perceived_at is None:
+    def track(self, parts: list[int], start: bool = False) -> None:
+        """During an approach on ``parts``, one of which does not rest on the table (it hangs from a
+        lifted part and may have swung since the group planned): estimate again at the approach's
+        ``start``, and then every ``track_period`` s (None: not again). Oracle: live already."""
+        if self.perception.live or self.perceived_at is None or all(self.part_on_table(p) for p in parts):
             return
-        if float(self.d.time) - self.perceived_at >= period and not all(self.part_on_table(p) for p in parts):
+        period = self.perception.track_period
+        if start:
+            self.perceive("approach")
+        elif period and float(self.d.time) - self.perceived_at >= period:
             self.perceive("track")
 
     def perceived_part_poses(self) -> np.ndarray:

@@ -297,7 +297,8 @@ def _view(cfg: ViewConfig, ep: Episode, recording_id: str | None, name: str | No
 
         sampler = _GroupSampler(EvaluateConfig(checkpoint=Path("."), asset=ep.asset, out=Path("."),
                                                assets_dir=ep.assets_dir, perception="estimated",
-                                               depth_noise=ep.depth_noise, scan_points=sc.n_points,
+                                               depth_noise=ep.depth_noise, track_period=ep.track_period,
+                                               scan_points=sc.n_points,
                                                scan_width=sc.width, scan_height=sc.height), scene, None, ep.scene_seed)
         sampler.scan_cfg = sc
         perception = ScanPerception(sampler)

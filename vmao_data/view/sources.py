@@ -34,6 +34,7 @@ Evaluation run (``--evaluation DIR --run I [--cell CELL]``): the run file the ev
       "probability": "run_0003.npz",     # optional: relative to the run file's folder, or to DIR
       "perception": "estimated",         # optional (default oracle): the controller's perception, replayed
       "depth_noise_m": 0.0,              # optional (default 0): the scans' depth noise
+      "track_period_s": 0.0,             # optional (default 0): the estimating perception's rescan period
       # optional (other keys, e.g. "run", "attempts", are ignored):
       "episode": {"seed": 7, ...},       # EpisodeConfig overrides (default: order and seed above)
       "scan": {"width": 320, "height": 240, "n_points": 2048},  # how the scan was made
@@ -112,6 +113,7 @@ class Episode:
     asset_manifest: str | None = None  # sha256 of the asset manifest the episode was made with
     perception: str = "oracle"  # the controller's perception (evaluation runs: estimated | oracle)
     depth_noise: float = 0.0  # m, the scans' depth noise
+    track_period: float = 0.0  # s between the estimating perception's rescans during an approach (0: at its start)
     notes: list = dataclasses.field(default_factory=list)
 
     # The first scan's arrays (None without a stored scan), for callers that draw one scan.
@@ -282,7 +284,7 @@ def from_evaluation(cfg: ViewConfig) -> Episode:
     if not isinstance(noise, (int, float)) or isinstance(noise, bool) or not noise >= 0:
         raise ViewError(f"{path}: 'depth_noise_m' must be a number >= 0, got {noise!r}")
     ev = Episode(
-        perception=perception, depth_noise=float(noise),
+        perception=perception, depth_noise=float(noise), track_period=float(d.get("track_period_s") or 0.0),
         source="evaluation",
         info={"evaluation": str(cfg.evaluation), "run": int(cfg.run), "file": str(path), "seed": seed,
               "asset": d["asset"], "robot": d["robot"], "arms": arms, "order": d["order"]},
