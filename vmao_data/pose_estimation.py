@@ -71,6 +71,11 @@ class ICPConfig:
     colour_weight: float = 0.002  # metres of residual per unit of mean colour distance (0..1)
     articulated: bool = True  # choose among the candidates with the kinematic model (step 2)
     joint_grid: int = 73  # values per joint in the coarse search (then a 9-step local refinement)
+    # Open3D's ICP sums in parallel, in an order that varies from run to run: the same input gives
+    # poses that differ in the last bits (up to ~2e-15 seen). Each ICP result is snapped to this grid
+    # (m, and rad of its rotation vector) so that the same scan gives the same estimate: a result
+    # falls on the other side of a grid line only when the jitter straddles one (~1e-6 per value).
+    snap: float = 1e-9
 
 
 class ICPEstimator:
@@ -154,7 +159,7 @@ class ICPEstimator:
         for dist in distances:
             T = reg.registration_icp(src, model.o3d, dist, T, reg.TransformationEstimationPointToPlane(),
                                      reg.ICPConvergenceCriteria(max_iteration=self.cfg.iterations)).transformation
-        return invert(np.asarray(T))
+        return snap_pose(invert(np.asarray(T)), self.cfg.snap)
 
     def _score(self, obs: np.ndarray, rgb: np.ndarray, model: "PartModel", pose: np.ndarray) -> float:
         """Truncated mean point-to-mesh distance (metres) + weighted colour disagreement."""
@@ -216,6 +221,19 @@ class PartModel:
         diff = np.full(len(pts), 0.5)
         diff[near] = np.abs(rgb[near].astype(float) - self.rgb[nn[near]].astype(float)).mean(1) / 255.0
         return float(diff.mean())
+
+
+def snap_pose(T: np.ndarray, step: float) -> np.ndarray:
+    """[4, 4] ``T`` with its translation and rotation vector rounded to multiples of ``step`` (0: as is)."""
+    if step <= 0:
+        return T
+    from scipy.spatial.transform import Rotation
+
+    out = np.eye(4)
+    rv = np.round(Rotation.from_matrix(T[:3, :3]).as_rotvec() / step) * step
+    out[:3, :3] = Rotation.from_rotvec(rv).as_matrix()
+    out[:3, 3] = np.round(T[:3, 3] / step) * step
+    return out
 
 
 def _material_colours(mjcf: Path) -> dict[str, tuple[int, int, int]]:

@@ -95,3 +95,22 @@ def test_too_few_observed_points(laptop):
     hidden = scan.__class__(**{**scan.__dict__, "part": np.where(scan.from_mesh, scan.part, -1).astype(np.int16)})
     with pytest.raises(PoseEstimationError, match="root part 'link_1': only 0 observed points"):
         ICPEstimator().estimate(hidden, scene.asset)
+
+
+def test_icp_gives_the_same_bits_for_the_same_scan(laptop):
+    """Open3D's ICP sums in parallel in a varying order (last-bit differences from run to run); the
+    estimator snaps each result to ICPConfig.snap, so repeated estimates on one scan are identical."""
+    from vmao_data.pose_estimation import PartModel, _pca_candidates, snap_pose
+
+    scene, scan = laptop
+    est = ICPEstimator()
+    obs = scan.xyz[(scan.part == 0) & ~scan.from_mesh].astype(np.float64)
+    model = PartModel.load(scene.asset, scene.part_names[0], est.cfg.model_points, seed=0)
+    T0 = _pca_candidates(obs, model.xyz)[0]
+    results = {est._icp(obs, model, T0, est.cfg.distances).tobytes() for _ in range(30)}
+    assert len(results) == 1
+    T = np.frombuffer(results.pop()).reshape(4, 4)
+    np.testing.assert_array_equal(snap_pose(T, est.cfg.snap), T)  # on the grid already
+    np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-12)
+    a, b = (np.stack(list(est.estimate(scan, scene.asset).values())) for _ in range(2))
+    assert a.tobytes() == b.tobytes()
