@@ -100,6 +100,9 @@ def test_the_planned_grasp_moves_with_the_perceived_pose(pliers):
     for name, perception in (("oracle", None), ("offset", Offset(delta))):
         sim = EpisodeSim(pliers, EpisodeConfig(order="sequential", seed=SEED), perception=perception)
         sim.run_for(sim.cfg.settle_seconds)
+        if perception is not None:  # no estimate yet: nothing to plan on (never the truth instead)
+            with pytest.raises(RuntimeError, match="no estimate of the object yet"):
+                GraspPlanner(sim)
         sim.perceive("test")
         plan = GraspPlanner(sim).plan_group([k], contacts, [1])[k]
         T = matmul(sim.perceived_part_poses()[plan.part], plan.grasp_in_part)  # the planned grasp, world

@@ -8,6 +8,7 @@
 - ``osc``: Operational Space Control;
 - ``ocao``: Object-centric Control for Articulated Objects (paper appendix A);
 - ``monitor``: failure checks every control period (arm contacts, slip, divergence);
+- ``perception``: what the controller knows of the object (the simulation by default, or estimates);
 - ``sim``: the running simulation of an episode;
 - ``grasping``, ``moving``: the episode's phases (plan and execute grasps; OCAO moves);
 - ``episode``: grasp orders, the episode runner and its outcome.

@@ -38,7 +38,7 @@ class EpisodeSim:
         self.perception = OraclePerception() if perception is None else perception
         # The controller's belief about the object: the simulation itself (oracle) or an MjData whose
         # object qpos is the latest estimate (its arm qpos is stale: read the arms from ``d``).
-        self.seen = self.d if self.perception.live else mujoco.MjData(self.m)
+        self._seen = self.d if self.perception.live else mujoco.MjData(self.m)
         self.perceived_at: float | None = None  # sim time of the latest estimate
         # (time s, reason, perceived object qpos [7 + J], true object qpos [7 + J]) per estimate
         self.perceptions: list[tuple[float, str, np.ndarray, np.ndarray]] = []
@@ -182,7 +182,7 @@ class EpisodeSim:
             return
         adr = self.scene.object_qpos_adr
         q = check_object_qpos(self.perception.object_qpos(self, reason), len(adr), reason)
-        seen = self.seen
+        seen = self._seen
         seen.qpos[:] = self.d.qpos
         seen.qpos[adr] = q
         mujoco.mj_kinematics(self.m, seen)
@@ -202,6 +202,14 @@ class EpisodeSim:
         elif period and float(self.d.time) - self.perceived_at >= period:
             self.perceive("track")
 
+    @property
+    def seen(self) -> mujoco.MjData:
+        """The object as the controller knows it (``d`` itself with the oracle); an estimating
+        perception must have been asked (``perceive``) before the controller reads it."""
+        if self.perceived_at is None and not self.perception.live:
+            raise RuntimeError("no estimate of the object yet: EpisodeSim.perceive comes before planning")
+        return self._seen
+
     def perceived_part_poses(self) -> np.ndarray:
         """[P, 4, 4] the part poses the controller believes (the simulation's with the oracle)."""
         return self.scene.part_poses(self.seen)
@@ -212,7 +220,7 @@ class EpisodeSim:
 
     def believed_qpos(self) -> np.ndarray:
         """[nq] the arms' measured joints with the object as perceived (oracle: ``d.qpos`` itself)."""
-        if self.seen is self.d:
+        if self.perception.live:
             return self.d.qpos
         q = self.d.qpos.copy()
         adr = self.scene.object_qpos_adr
