@@ -270,3 +270,22 @@ def test_the_evaluate_stage_refuses_an_unknown_setting():
 
     with pytest.raises(VmaoError, match="unknown setting 'estimator' .renamed: perception"):
         _evaluate({"kind": "evaluate", "estimator": "icp"}, {"outputs": []})
+
+
+def test_a_scan_icp_cannot_fit_ends_the_run_as_perception_failed(catalog_assets, checkpoint, tmp_path, monkeypatch):
+    """No crash and no truth instead: the run is recorded with cause perception_failed."""
+    from vmao_data.pose_estimation import ICPEstimator, PoseEstimationError
+
+    def blind(self, scan, asset):
+        raise PoseEstimationError("root part 'link_0': only 3 observed points in the scan (need 20)")
+
+    monkeypatch.setattr(ICPEstimator, "estimate", blind)
+    out = tmp_path / "e"
+    r = evaluate(EvaluateConfig(checkpoint=checkpoint, asset="pliers_b", out=out, assets_dir=catalog_assets, runs=1,
+                                attempts=2, scan_points=N, scan_width=160, scan_height=120))
+    assert r.causes == {"perception_failed": 1} and r.successes == 0
+    row = pq.read_table(r.cell_parquet).to_pylist()[0]
+    assert row["attempts"] == 0 and row["scans"] == 0 and row["perception_scans"] == 0
+    run = json.loads((out / "episodes" / r.cell / "run_0000.json").read_text())
+    assert run["outcome"]["cause"] == "perception_failed" and "only 3 observed points" in run["outcome"]["detail"]
+    assert np.load(out / "episodes" / r.cell / run["probability"])["xyz"].shape == (0, N, 3)
