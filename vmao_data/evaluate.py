@@ -26,10 +26,11 @@ Perception (``EvaluateConfig.perception``, ``--perception``), what the run knows
   true poses, the renderer's segmentation for the mask, the controller reading the simulation).
 
 ``depth_noise`` (``--depth-noise``, metres): Gaussian noise on every rendered depth (``ScanConfig``),
-seeded by the scene; 0 keeps the scans bit for bit as without it. Each grasp group draws from the scene it meets
-(paper 3.2): before a later group plans, the scene is scanned again (the earlier groups' parts
-lifted), poses are estimated on that scan, and the group's tuples are drawn on it. A run whose
-first grasp cannot be planned (IK failed or no path, before any arm moved) samples again, up to
+seeded by the scene; 0 keeps the scans bit for bit as without it.
+
+Each grasp group draws from the scene it meets (paper 3.2): before a later group plans, the scene
+is scanned again (the earlier groups' parts lifted), poses are estimated on that scan, and the
+group's tuples are drawn on it. A run whose first grasp cannot be planned (IK failed or no path, before any arm moved) samples again, up to
 ``attempts``; a planning failure of a later group, after the first has grasped and moved, ends
 the run as a failure. Every number in the table comes from executed episodes.
 
