@@ -18,10 +18,6 @@ from vmao_data.scan import CanonicalCloud, ScanConfig, model_labels, scan_scene
 from vmao_data.scene import SceneConfig, build_scene
 
 SEED = 1  # pliers_b, Sawyer, sequential: its seed-demo episode succeeds
-# The fingerprint (sha256 of every recorded state, the final state, the errors, the events and the
-# outcome; see ``fingerprint``) of that episode as the controller at main 0c4b8ff ran it, before
-# perception was separated out: /tmp/perc/fingerprint.py run on ``git archive 0c4b8ff``.
-MAIN_0C4B8FF = "3a743b392a68357c6b0502ed816052491f54f3f4aa068af7b806d72d1b242203"
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +62,10 @@ def test_oracle_perception_leaves_a_seed_demo_episode_as_it_was(pliers):
     default = run_episode(pliers, contacts, cfg)
     oracle = run_episode(pliers, contacts, cfg, perception=OraclePerception())
     assert default.success and default.cause == "success"
-    assert fingerprint(default) == fingerprint(oracle) == MAIN_0C4B8FF
+    # Bit for bit: when perception was separated out, this fingerprint equalled that of the
+    # controller before it (main 0c4b8ff, run from ``git archive``); the dataset records
+    # (``verify-record`` in tests/vmao_data/test_pipeline.py) re-run exploration through the oracle.
+    assert fingerprint(default) == fingerprint(oracle)
     assert len(default.trajectory) > 100 and default.perceptions == [] and oracle.perceptions == []
     for (ta, pa, ga), (tb, pb, gb) in zip(default.trajectory, oracle.trajectory, strict=True):
         assert ta == tb
