@@ -26,6 +26,9 @@ import torch.nn.functional as F
 from .cvae import ContactCVAE, Level, Top1Baseline
 
 WIDTH_CANDIDATES = 64  # most probable points per finger among which a pair of feasible width is sought
+# cos 45 deg: the least a finger's contact normal faces the closing axis for an antipodal pair (the
+# friction cone of 0.65 is 33 deg wide; scan normals are noisy)
+ANTIPODAL_COS = 0.7071
 
 
 def _check(xyz: torch.Tensor, rgb: torch.Tensor, mask: torch.Tensor, k: int) -> None:
@@ -64,14 +67,18 @@ def best_distinct_pairs(logits: torch.Tensor, mask: torch.Tensor, k: int) -> tor
 
 
 def best_pairs_within(logits: torch.Tensor, xyz: torch.Tensor, width: tuple[float, float], k: int = 1,
-                      candidates: int = WIDTH_CANDIDATES, max_rise: float | None = None) -> torch.Tensor:
+                      candidates: int = WIDTH_CANDIDATES, max_rise: float | None = None,
+                      normals: torch.Tensor | None = None, min_facing: float = ANTIPODAL_COS) -> torch.Tensor:
     """Per map, the ``k`` most probable pairs of distinct points at a distance within ``width``
     (m): ``logits [B, N, 2]`` (masked points at -inf), ``xyz [N, 3]`` -> ``[B, k, 2]``. Pairs are
     sought among each finger's ``candidates`` most probable points; where fewer than ``k`` such
     pairs exist there, the rest are the best pairs regardless of width (the planner then refuses
     them, as it would have). ``max_rise``: a feasible pair's closing axis also rises at most this
     sine out of the horizontal plane (z up): a part that lies flat on the table and is pinched
-    across, such as a plier half, cannot be pinched top to bottom, one finger under the table."""
+    across, such as a plier half, cannot be pinched top to bottom, one finger under the table.
+    ``normals [N, 3]`` (outward, unit): a feasible pair is also antipodal — each point's normal
+    faces away from the other point by at least ``min_facing`` (cosine): two points on the same
+    face of a handle are the right distance apart, but a finger closing on them meets nothing."""
     lo, hi = width
     c = min(max(candidates, k + 1), logits.shape[1])
     score = F.logsigmoid(logits.float())
@@ -83,6 +90,10 @@ def best_pairs_within(logits: torch.Tensor, xyz: torch.Tensor, width: tuple[floa
     ok = distinct & (dist >= lo) & (dist <= hi)
     if max_rise is not None:
         ok &= diff[..., 2].abs() <= max_rise * dist
+    if normals is not None:  # diff = p1 - p2: n1 along +diff, n2 along -diff
+        n1, n2 = normals[i1].unsqueeze(2), normals[i2].unsqueeze(1)  # [B, c, 1, 3], [B, 1, c, 3]
+        scale = dist.clamp_min(1e-9)
+        ok &= ((n1 * diff).sum(-1) >= min_facing * scale) & (-(n2 * diff).sum(-1) >= min_facing * scale)
     total = v1.unsqueeze(2) + v2.unsqueeze(1)
     # Feasible pairs first, then the others, each group by probability: feasible scores shifted to
     # >= 0, the others to <= -1 (exact whatever the logits' range); a point with itself or a masked
@@ -109,6 +120,7 @@ def sample_contact_tuples(
     decode_batch: int = 8,
     width: tuple[float, float] | None = None,
     max_rise: float | None = None,
+    normals: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """K contact tuples for one scene.
 
@@ -120,6 +132,7 @@ def sample_contact_tuples(
     probable pair the gripper can close on (:func:`best_pairs_within`; Top-1: its k best);
     None: the two fingers' argmax (CVAE), the k best distinct pairs (Top-1). ``max_rise`` (with
     ``width``): the closing axis's largest sine above the horizontal (:func:`best_pairs_within`).
+    ``normals [N, 3]`` (with ``width``): outward surface normals; feasible pairs are antipodal.
     """
     if not isinstance(model, (ContactCVAE, Top1Baseline)):
         raise TypeError(f"sample_contact_tuples: expected ContactCVAE or Top1Baseline, got {type(model).__name__}")
@@ -133,6 +146,7 @@ def sample_contact_tuples(
         rgb_b = rgb.to(device, torch.float32).unsqueeze(0)
         model.check_inputs(xyz_b, rgb_b, None)
         mask_d = mask.to(device)
+        nrm = None if normals is None else torch.as_tensor(normals).to(device, torch.float32)
         geometry = model.geometry(xyz_b)  # once per scene, for every code
         levels = model.encode(xyz_b, rgb_b, geometry)
         if isinstance(model, Top1Baseline):
@@ -141,7 +155,7 @@ def sample_contact_tuples(
                 indices = best_distinct_pairs(logits, mask_d, k)
             else:
                 logits = logits.masked_fill(~mask_d.view(-1, 1), float("-inf"))
-                indices = best_pairs_within(logits[None], xyz_b[0], width, k, max_rise=max_rise)[0]
+                indices = best_pairs_within(logits[None], xyz_b[0], width, k, max_rise=max_rise, normals=nrm)[0]
         else:
             z = model.sample_z(k, generator)
             chunks = []
@@ -153,7 +167,7 @@ def sample_contact_tuples(
                 if width is None:
                     chunks.append(logits.argmax(dim=1))  # [b, 2]
                 else:
-                    chunks.append(best_pairs_within(logits, xyz_b[0], width, max_rise=max_rise)[:, 0])
+                    chunks.append(best_pairs_within(logits, xyz_b[0], width, max_rise=max_rise, normals=nrm)[:, 0])
             indices = torch.cat(chunks)
     finally:
         model.train(was_training)

@@ -155,3 +155,21 @@ def test_best_pairs_within_a_rise_limit_keeps_closing_axes_near_horizontal():
     assert best_pairs_within(logits, xyz, (0.01, 0.06), k=1)[0].tolist() == [[0, 1]]
     # (0, 2) is level; (0, 1) rises 1.0 (sine), (2, 1) 0.6: above 0.5
     assert best_pairs_within(logits, xyz, (0.01, 0.06), k=1, max_rise=0.5)[0].tolist() == [[0, 2]]
+
+
+def test_best_pairs_within_with_normals_keeps_antipodal_pairs_only():
+    """Four points of a 2 cm wide bar: two on its top face, one on each side. Without normals the
+    most probable pair of the right width is the two top points (a pinch that meets nothing);
+    with the outward normals it is the two sides."""
+    from vmao_model.sampling import best_pairs_within
+
+    xyz = torch.tensor([[0.0, -0.01, 0.01], [0.0, 0.01, 0.01], [0.0, -0.01, 0.0], [0.0, 0.01, 0.0]])
+    xyz[1, 1] = 0.011  # top points 2.1 cm apart, sides 2 cm
+    normals = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0], [0.0, 1.0, 0.0]])
+    logits = torch.tensor([[[4.0, 0.0], [0.0, 4.0], [1.0, 0.0], [0.0, 1.0]]])
+    width = (0.015, 0.025)
+    assert best_pairs_within(logits, xyz, width, k=1)[0].tolist() == [[0, 1]]
+    assert best_pairs_within(logits, xyz, width, k=1, normals=normals)[0].tolist() == [[2, 3]]
+    # finger 1 on the +y side and finger 2 on the -y side: the normals face the wrong way
+    swapped = torch.tensor([[[4.0, 0.0], [0.0, 4.0], [0.0, 1.0], [1.0, 0.0]]])
+    assert best_pairs_within(swapped, xyz, width, k=1, normals=normals)[0].tolist() == [[3, 2]]
