@@ -187,29 +187,6 @@ class PerceptionFailed(VmaoError):
     """A scan on which the run's perception found no estimate (or no affordance region)."""
 
 
-NORMAL_NEIGHBOURS = 16  # scan points whose spread gives a point's surface normal
-SIDE_NEIGHBOURS = 64  # scan points whose centroid says which side of the surface the material is on
-
-
-def surface_normals(xyz: np.ndarray, k: int = NORMAL_NEIGHBOURS, k_side: int = SIDE_NEIGHBOURS) -> np.ndarray:
-    """[N, 3] outward unit normals of a scan's points ``xyz [N, 3]``: the least-spread direction of
-    each point's ``k`` nearest neighbours (PCA), turned away from the centroid of its ``k_side``
-    nearest — on a handle or a lid a few centimetres across, that centroid lies inside the
-    material (the other faces' points), so the normal points out. Written here rather than with
-    Open3D's ``estimate_normals``, whose orientation options (towards one camera, or a consistent
-    tangent plane) do not say which side is outside for a scan fused from several cameras."""
-    from scipy.spatial import cKDTree
-
-    pts = np.asarray(xyz, np.float64)
-    _, nb = cKDTree(pts).query(pts, k=min(max(k, k_side), len(pts)))
-    near = pts[nb[:, :k]]  # [N, k, 3]
-    q = near - near.mean(axis=1)[:, None, :]
-    _, vec = np.linalg.eigh(np.einsum("nki,nkj->nij", q, q))
-    n = vec[:, :, 0]
-    side = np.where(((pts - pts[nb].mean(axis=1)) * n).sum(1) < 0, -1.0, 1.0)
-    return (n * side[:, None]).astype(np.float32)
-
-
 class _GroupSampler:
     """Contact tuples for one run, each grasp group's drawn from the scan it meets (paper 3.2:
     P(g1 | p(0)) P(g2 | p(1)) ...): the first group's from the scan of the initial scene (``attempts``
@@ -312,13 +289,15 @@ class _GroupSampler:
         import torch
 
         from vmao_model.data import rgb_to_float
+        from vmao_data.scan import model_normals
         from vmao_model.sampling import sample_contact_tuples
 
         obs = self.observed[-1]
         assert obs.scan is scan
         xyz, rgb = torch.as_tensor(scan.xyz, dtype=torch.float32), rgb_to_float(scan.rgb)
         gen = torch.Generator().manual_seed(int(np.random.SeedSequence([self.seed, stream]).generate_state(1)[0]))
-        normals = torch.as_tensor(surface_normals(scan.xyz))
+        # the antipodal rule's normals: the registered part models' (exact on their faces)
+        normals = torch.as_tensor(model_normals(scan.xyz, obs.poses, self.cloud))
         out = {}
         for i in parts:
             mask = torch.as_tensor(obs.affordance & (obs.part == i))

@@ -304,6 +304,18 @@ def model_labels(xyz: np.ndarray, part_poses: np.ndarray, cloud: CanonicalCloud,
     return part, affordance
 
 
+def model_normals(xyz: np.ndarray, part_poses: np.ndarray, cloud: CanonicalCloud) -> np.ndarray:
+    """[N, 3] outward unit normals of points [N, 3] from the part models placed at ``part_poses``
+    [P, 4, 4] (e.g. estimated): the mesh normal of the nearest canonical point, turned by its part's
+    pose. Exact on a registered model's faces, where a normal fitted to a few scan points of a
+    handle 1.4 cm thick mixes its faces."""
+    poses = np.asarray(part_poses, np.float64)
+    world = cloud.world(poses).astype(np.float64)
+    _, nn = cKDTree(world).query(np.asarray(xyz, np.float64))
+    n = matvec(poses[cloud.part[nn], :3, :3], cloud.normal[nn].astype(np.float64))
+    return (n / np.linalg.norm(n, axis=1, keepdims=True).clip(1e-12)).astype(np.float32)
+
+
 def _nearest_affordance(xyz: np.ndarray, part: np.ndarray, poses: np.ndarray, cloud: CanonicalCloud) -> np.ndarray:
     """[N] affordance of each camera point: that of the nearest canonical point of its part."""
     out = np.zeros(len(xyz), bool)

@@ -289,28 +289,3 @@ def test_a_scan_icp_cannot_fit_ends_the_run_as_perception_failed(catalog_assets,
     run = json.loads((out / "episodes" / r.cell / "run_0000.json").read_text())
     assert run["outcome"]["cause"] == "perception_failed" and "only 3 observed points" in run["outcome"]["detail"]
     assert np.load(out / "episodes" / r.cell / run["probability"])["xyz"].shape == (0, N, 3)
-
-
-def test_surface_normals_of_a_box_point_out():
-    """Points on the faces of a plier-handle-sized bar (1.5 x 2 x 10 cm): each normal is its face's
-    outward normal."""
-    from vmao_data.evaluate import surface_normals
-
-    rng = np.random.default_rng(0)
-    half = np.array([0.0075, 0.01, 0.05])
-    pts, want = [], []
-    for axis in range(3):
-        for sign in (-1.0, 1.0):
-            p = rng.uniform(-half, half, size=(200, 3))
-            p[:, axis] = sign * half[axis]
-            keep = np.all(np.abs(p) <= half - 0.002 + (np.arange(3) == axis) * 0.002, axis=1)  # off the edges
-            pts.append(p[keep])
-            n = np.zeros((keep.sum(), 3))
-            n[:, axis] = sign
-            want.append(n)
-    pts, want = np.concatenate(pts), np.concatenate(want)
-    got = surface_normals(pts)
-    assert got.shape == pts.shape and got.dtype == np.float32
-    cos = (got * want).sum(1)
-    # within the antipodal rule's 45 degrees (sampling.ANTIPODAL_COS) nearly everywhere, and out, not in
-    assert np.median(cos) > 0.99 and (cos > 0.7071).mean() > 0.97 and (cos < 0).mean() < 0.01

@@ -298,3 +298,32 @@ def test_multisampling_changes_colour_edges_only(scene):
             np.testing.assert_array_equal(a.geom, b.geom)
             differs = np.any(a.rgb != b.rgb, axis=-1)
             assert 0 < differs.mean() < 0.2
+
+
+def test_model_normals_are_the_posed_models_face_normals():
+    """Points 1 mm off the faces of a posed bar model (1.4 x 2 x 10 cm, turned 30 degrees about z and
+    moved): each takes its face's outward normal, turned by the pose, to float precision."""
+    from vmao_data.scan import CanonicalCloud, model_normals
+
+    rng = np.random.default_rng(0)
+    half = np.array([0.007, 0.01, 0.05])
+    pts, nrm = [], []
+    for axis in range(3):
+        for sign in (-1.0, 1.0):
+            p = rng.uniform(-half + 0.003, half - 0.003, size=(300, 3))
+            p[:, axis] = sign * half[axis]
+            n = np.zeros((300, 3))
+            n[:, axis] = sign
+            pts.append(p), nrm.append(n)
+    xyz, normal = np.concatenate(pts), np.concatenate(nrm)
+    cloud = CanonicalCloud(xyz.astype(np.float32), np.zeros((len(xyz), 3), np.uint8), normal.astype(np.float32),
+                           np.zeros(len(xyz), np.int16), np.ones(len(xyz), bool))
+    c, s = np.cos(np.radians(30)), np.sin(np.radians(30))
+    T = np.eye(4)
+    T[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+    T[:3, 3] = [0.3, -0.1, 0.8]
+    face = rng.integers(0, len(xyz), 200)
+    query = xyz[face] @ T[:3, :3].T + T[:3, 3] + 0.001 * (normal[face] @ T[:3, :3].T)  # 1 mm outside
+    got = model_normals(query, T[None], cloud)
+    assert got.shape == (200, 3) and got.dtype == np.float32
+    np.testing.assert_allclose(got, normal[face] @ T[:3, :3].T, atol=1e-6)

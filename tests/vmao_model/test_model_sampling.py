@@ -1,6 +1,7 @@
 """Contact tuples inside the affordance region."""
 
 import itertools
+import math
 
 import pytest
 import torch
@@ -173,3 +174,19 @@ def test_best_pairs_within_with_normals_keeps_antipodal_pairs_only():
     # finger 1 on the +y side and finger 2 on the -y side: the normals face the wrong way
     swapped = torch.tensor([[[4.0, 0.0], [0.0, 4.0], [0.0, 1.0], [1.0, 0.0]]])
     assert best_pairs_within(swapped, xyz, width, k=1, normals=normals)[0].tolist() == [[3, 2]]
+
+
+def test_a_diagonal_pair_across_a_handle_is_not_antipodal():
+    """Two points on opposite sides of a 1.4 cm handle, but 1.3 cm apart along it too (the closing
+    axis 43 degrees off the side normals, how the quickstart's first grasps missed): refused at
+    ANTIPODAL_COS (25 degrees); the straight pair behind it is taken."""
+    from vmao_model.sampling import ANTIPODAL_COS, best_pairs_within
+
+    assert abs(ANTIPODAL_COS - math.cos(math.radians(25))) < 1e-3
+    xyz = torch.tensor([[-0.007, 0.0, 0.0], [0.007, 0.013, 0.0], [-0.007, 0.03, 0.0], [0.007, 0.03, 0.0]])
+    normals = torch.tensor([[-1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    logits = torch.tensor([[[4.0, 0.0], [0.0, 4.0], [1.0, 0.0], [0.0, 1.0]]])
+    width = (0.01, 0.025)
+    # finger 1 at -x, finger 2 at +x: diff = p1 - p2 points along -x, finger 1's normal
+    assert best_pairs_within(logits, xyz, width, k=1, normals=normals, min_facing=0.7071)[0].tolist() == [[0, 1]]
+    assert best_pairs_within(logits, xyz, width, k=1, normals=normals)[0].tolist() == [[2, 3]]
