@@ -61,6 +61,9 @@ class ModelConfig:
     contact_channels: int = 2
     latent_dim: int = 16
     beta: float = 1e-3
+    # "Free bits" (Kingma et al. 2016): each latent dim's KL counts only above this many nats (batch
+    # mean), so the posterior may carry that much about the contacts at no cost. 0: the plain KL.
+    free_bits: float = 0.0
     norm: bool = True  # BatchNorm in the shared MLPs
 
     def __post_init__(self):
@@ -74,6 +77,8 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.npoints must decrease, got {self.npoints}")
         if self.final_layer not in ("upconv", "fp"):
             raise ValueError(f"ModelConfig.final_layer must be 'upconv' or 'fp', got {self.final_layer!r}")
+        if not self.free_bits >= 0.0:
+            raise ValueError(f"ModelConfig.free_bits must be >= 0 nats, got {self.free_bits}")
         if self.latent_dim < 1:
             raise ValueError(f"ModelConfig.latent_dim must be >= 1, got {self.latent_dim}")
 
@@ -206,13 +211,14 @@ def use_reference_layers(model: nn.Module) -> nn.Module:
 
 
 def contact_loss(logits: torch.Tensor, target: torch.Tensor, mu: torch.Tensor | None = None,
-                 logvar: torch.Tensor | None = None, beta: float = 1.0) -> LossTerms:
+                 logvar: torch.Tensor | None = None, beta: float = 1.0, free_bits: float = 0.0) -> LossTerms:
     """Reconstruction + beta * KL.
 
     ``logits``, ``target`` ``[B, N, C]`` (target probabilities in [0, 1]): binary cross-entropy
     with logits, mean over batch, points and channels. ``mu``, ``logvar`` ``[B, D]``:
     ``KL(N(mu, sigma^2) || N(0, I))`` summed over latent dims, mean over the batch; zero
-    when they are None (Top-1).
+    when they are None (Top-1). ``free_bits`` > 0: the total counts each dim's batch-mean KL only
+    above that many nats (``LossTerms.kl`` stays the plain KL).
     """
     if logits.shape != target.shape:
         raise ValueError(f"logits {tuple(logits.shape)} and target {tuple(target.shape)} differ in shape")
@@ -224,7 +230,10 @@ def contact_loss(logits: torch.Tensor, target: torch.Tensor, mu: torch.Tensor | 
     if mu is None:
         kl = logits.new_zeros(())
     else:
-        kl = (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp()).sum(-1)).mean()
+        terms = -0.5 * (1 + logvar - mu.pow(2) - logvar.exp())  # [B, D]
+        kl = terms.sum(-1).mean()
+        if free_bits > 0:
+            return LossTerms(total=recon + beta * terms.mean(0).clamp_min(free_bits).sum(), recon=recon, kl=kl)
     return LossTerms(total=recon + beta * kl, recon=recon, kl=kl)
 
 
@@ -269,7 +278,7 @@ class _ContactNet(nn.Module):
 
     def loss(self, out: ContactOutput, target: torch.Tensor) -> LossTerms:
         """:func:`contact_loss` with this model's ``beta``; ``target [B, N, 2]`` in [0, 1]."""
-        return contact_loss(out.logits, target, out.mu, out.logvar, self.cfg.beta)
+        return contact_loss(out.logits, target, out.mu, out.logvar, self.cfg.beta, self.cfg.free_bits)
 
 
 class Top1Baseline(_ContactNet):

@@ -12,6 +12,9 @@ Entities, on the ``step`` timeline:
   probability (viridis: dark = 0, yellow = 1); ``val/scene{i}/posterior/finger{1,2}``: the map
   from the posterior mean of the true contact map (the reconstruction). Top-1 logs
   ``val/scene{i}/top1/finger{1,2}`` instead.
+- ``val/z_spread_m`` (CVAE): at each validation, the mean distance between the fixed codes' most
+  probable contact points over the logged scenes (:func:`vmao_model.sampling.argmax_spread`): 0
+  when every code decodes to the same contacts (the latent is ignored).
 
 Rollouts (:mod:`vmao_model.rollout`), on the ``step`` timeline at each rollout step:
 

@@ -178,3 +178,17 @@ def sample_contact_tuples(
         model.train(was_training)
     indices = indices.to(xyz.device)
     return indices, xyz[indices]
+
+
+def argmax_spread(probs: torch.Tensor, xyz: torch.Tensor) -> float:
+    """How far apart the maps of several latent codes put their contacts: ``probs [K, N, 2]`` (one
+    map per code), ``xyz [N, 3]`` -> the mean distance (m) between two codes' most probable points,
+    over code pairs and both fingers. 0 when every code decodes to the same argmax (a collapsed
+    posterior: the latent is ignored); where the data has several modes (a plier handle grasped
+    near its tip or near the pivot) the codes should reach more than one of them."""
+    if probs.dim() != 3 or probs.shape[1] != xyz.shape[0] or probs.shape[0] < 2:
+        raise ValueError(f"argmax_spread: probs must be [K >= 2, N={xyz.shape[0]}, C], got {tuple(probs.shape)}")
+    K = probs.shape[0]
+    pts = xyz[probs.argmax(dim=1)]  # [K, C, 3]
+    d = (pts.unsqueeze(0) - pts.unsqueeze(1)).norm(dim=-1)  # [K, K, C]
+    return float(d.sum() / (K * (K - 1) * probs.shape[2]))

@@ -66,6 +66,7 @@ from .data import Batch, ContactData, Samples, TrainError, batch_indices, split_
 from .geometry_cache import GeometryCache
 from .memory import keep_large_allocations
 from .rollout import plan_rollouts, read_rollout, run_rollout, step_folder
+from .sampling import argmax_spread
 
 __all__ = ["TrainConfig", "TrainResult", "TrainError", "CheckpointError", "train", "load_checkpoint",
            "load_model", "sample_contacts"]
@@ -478,9 +479,17 @@ def train(cfg: TrainConfig, on_step: Callable[[int, int, dict], None] | None = N
                     timing["val_s"] += t4 - t3
                     if recording is not None:
                         recording.scalars(done, {f"loss/val/{k}": x for k, x in v.items()})
+                        spreads = []
                         for i, lb in enumerate(log_batches):
-                            for name, probs in _maps(model, lb.to(device), codes).items():
+                            maps = _maps(model, lb.to(device), codes)
+                            for name, probs in maps.items():
                                 recording.maps(done, i, name, probs)
+                            if codes is not None and len(codes) > 1:
+                                z = torch.as_tensor(np.stack([maps[f"z{j}"] for j in range(len(codes))]))
+                                spreads.append(argmax_spread(z, lb.xyz[0].cpu()))
+                        if spreads:  # 0: every fixed code decodes to the same contacts
+                            history["val"][-1]["z_spread_m"] = float(np.mean(spreads))
+                            recording.scalars(done, {"val/z_spread_m": history["val"][-1]["z_spread_m"]})
                     timing["log_s"] += time.perf_counter() - t4
                 due = plan is not None and _rollout_due(cfg, done)
                 if done % cfg.checkpoint_every == 0 or done == cfg.steps or due:

@@ -163,6 +163,22 @@ def test_loss_terms_match_closed_forms():
         contact_loss(logits, target[:, :5])
 
 
+def test_free_bits_count_each_dims_kl_above_the_threshold_only():
+    """free_bits: the total holds max(KL_d, free_bits) per latent dim (batch mean); a dim below it
+    gets no gradient; the reported KL is the plain one."""
+    mu = torch.tensor([[0.1, 2.0], [0.1, 2.0]], requires_grad=True)
+    logvar = torch.zeros(2, 2)
+    logits, target = torch.zeros(2, 4, 2), torch.full((2, 4, 2), 0.5)
+    terms = contact_loss(logits, target, mu, logvar, beta=1.0, free_bits=0.5)
+    per_dim = 0.5 * mu.detach()[0] ** 2  # [0.005, 2.0] nats
+    torch.testing.assert_close(terms.kl, per_dim.sum())
+    torch.testing.assert_close(terms.total, terms.recon + 0.5 + per_dim[1])
+    terms.total.backward()
+    assert mu.grad[:, 0].abs().max().item() == 0.0 and mu.grad[:, 1].abs().min().item() > 0.0
+    with pytest.raises(ValueError, match="free_bits"):
+        ModelConfig(free_bits=-1.0)
+
+
 def test_kl_is_finite_and_every_parameter_gets_a_gradient(tiny_config, scenes):
     torch.manual_seed(0)
     model = ContactCVAE(tiny_config)

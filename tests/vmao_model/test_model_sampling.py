@@ -190,3 +190,17 @@ def test_a_diagonal_pair_across_a_handle_is_not_antipodal():
     # finger 1 at -x, finger 2 at +x: diff = p1 - p2 points along -x, finger 1's normal
     assert best_pairs_within(logits, xyz, width, k=1, normals=normals, min_facing=0.7071)[0].tolist() == [[0, 1]]
     assert best_pairs_within(logits, xyz, width, k=1, normals=normals)[0].tolist() == [[2, 3]]
+
+
+def test_argmax_spread_is_zero_for_one_mode_and_the_mode_distance_for_two():
+    """Three codes on 3 points: all peaking on point 0 -> 0; two on point 0 and one on point 2
+    (4 cm away) -> the mean over the 6 ordered code pairs, 4 of which are 4 cm: 2.67 cm."""
+    from vmao_model.sampling import argmax_spread
+
+    xyz = torch.tensor([[0.0, 0.0, 0.0], [0.02, 0.0, 0.0], [0.04, 0.0, 0.0]])
+    one = torch.tensor([[0.9, 0.1, 0.0]]).T.expand(3, 2)  # [N, 2]
+    assert argmax_spread(torch.stack([one, one, one]), xyz) == 0.0
+    other = torch.tensor([[0.0, 0.1, 0.9]]).T.expand(3, 2)
+    assert argmax_spread(torch.stack([one, one, other]), xyz) == pytest.approx(0.04 * 4 / 6)
+    with pytest.raises(ValueError, match="K >= 2"):
+        argmax_spread(one[None], xyz)

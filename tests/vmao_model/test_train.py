@@ -309,9 +309,12 @@ def test_rrd_opens_with_rerun_cli_and_holds_curves_and_maps(overfit_run):
     assert printed.returncode == 0, printed.stderr
     entities = {line.split(" - ")[1] for line in printed.stdout.splitlines() if line.startswith("Chunk(")}
     want = {"/loss/total", "/loss/recon", "/loss/kl", "/loss/val/total", "/loss/val/recon", "/loss/val/kl",
-            "/val/scene0/rgb", "/val/scene0/contacts", "/val/scene1/label/finger2"}
+            "/val/scene0/rgb", "/val/scene0/contacts", "/val/scene1/label/finger2", "/val/z_spread_m"}
     want |= {f"/val/scene{i}/{m}/finger{k}" for i in (0, 1) for m in ("z0", "z1", "z2", "posterior") for k in (1, 2)}
     assert want <= entities, sorted(want - entities)
+    metrics = json.loads((r.checkpoint.parent / "metrics.json").read_text())
+    spreads = [v["z_spread_m"] for v in metrics["val"]]
+    assert spreads and all(0.0 <= s < 1.0 for s in spreads)  # metres between the codes' argmax contacts
 
 
 def test_top1_logs_its_map(dataset, tmp_path, tiny_config):
