@@ -71,6 +71,9 @@ from vmao_data.manifest import code_version, save_npz
 
 METHODS = {"cvae": "V-MAO", "top1": "Top-1 Point"}
 PERCEPTIONS = ("estimated", "oracle")
+PERCEPTION_NOTE = ("estimated: part poses and joint values from ICP on fresh scans, the sampling mask from the posed "
+                   "part models; oracle: the simulator's poses and the renderer's segmentation; "
+                   "-depthXmm: Gaussian depth noise of X mm on the scans")  # what a table's perception modes mean
 MASK_WITHIN = 0.005  # m: a scan point farther from every posed part model is not on the object
 
 
@@ -569,6 +572,19 @@ def _stale_reason(rows: list[dict], hashes: dict[str, str]) -> str | None:
     return None
 
 
+def read_cells(out: Path) -> tuple[dict[str, list[dict]], list[tuple[str, str]]]:
+    """The per-run rows of each current cell in ``out/cells`` by name; (name, reason) of each stale one."""
+    current, stale, hashes = {}, [], {}
+    for c in sorted((out / "cells").glob("*.parquet")):
+        rows = pq.read_table(c).to_pylist()
+        reason = _stale_reason(rows, hashes) if rows else None
+        if reason is not None:
+            stale.append((c.stem, reason))
+        elif rows:
+            current[c.stem] = rows
+    return current, stale
+
+
 def write_table(out: Path) -> tuple[Path, Path, list[str]]:
     """Table 1 (robot x method x grasp order x perception mode rows, one column per object) from the
     current cells in ``out``. Cells of different perception modes are different rows; the caption
@@ -580,17 +596,9 @@ def write_table(out: Path) -> tuple[Path, Path, list[str]]:
     """
     groups: dict[tuple, dict[str, list[bool]]] = {}
     sources: dict[tuple, dict] = {}
-    stale: list[tuple[str, str]] = []
-    hashes: dict[str, str] = {}
     assets: list[str] = []
-    for c in sorted((out / "cells").glob("*.parquet")):
-        rows = pq.read_table(c).to_pylist()
-        if not rows:
-            continue
-        reason = _stale_reason(rows, hashes)
-        if reason is not None:
-            stale.append((c.stem, reason))
-            continue
+    current, stale = read_cells(out)
+    for rows in current.values():
         for r in rows:
             groups.setdefault((r["robot"], r["method"], r["order"], r["perception_mode"]), {}).setdefault(
                 r["asset"], []).append(r["success"])
@@ -604,10 +612,7 @@ def write_table(out: Path) -> tuple[Path, Path, list[str]]:
     modes = sorted({key[3] for key in groups})
     header = "| robot | method | grasp order | perception | " + " | ".join(assets) + " |"
     lines = ["# Success rate of manipulation (%, 95 % Wilson interval, runs)", "",
-             f"Perception: {', '.join(modes) if modes else 'none'} ("
-             "estimated: part poses and joint values from ICP on fresh scans, the sampling mask from the posed "
-             "part models; oracle: the simulator's poses and the renderer's segmentation; "
-             "-depthXmm: Gaussian depth noise of X mm on the scans)", "", header,
+             f"Perception: {', '.join(modes) if modes else 'none'} ({PERCEPTION_NOTE})", "", header,
              "|" + "---|" * (4 + len(assets))]
     csv_rows = []
     for (robot, method, order, mode) in sorted(groups):
