@@ -28,7 +28,7 @@ from typing import Callable
 
 from vmao_data.errors import VmaoError
 from vmao_data.manifest import dumps_canonical, sha256_file, source_state
-from vmao_data.stages import STAGES, relative, stage_hash
+from vmao_data.stages import STAGES, relative, stage_hash, unknown_setting
 
 RECORD_MODES = ("compare", "write", "replace")
 
@@ -77,6 +77,8 @@ def load_pipeline(path: Path) -> dict:
     for i, st in enumerate(stages):
         if st.get("kind") not in STAGES:
             raise VmaoError(f"{path}: stage {i} has kind {st.get('kind')!r}; one of {', '.join(STAGES)}")
+        if (why := unknown_setting(st["kind"], st)) is not None:
+            raise VmaoError(f"{path}: stage {i}: {why}")
     return doc
 
 

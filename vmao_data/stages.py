@@ -13,12 +13,14 @@ Stage kinds and their settings (paths are relative to the work folder unless abs
   tag there (:mod:`vmao_data.records`), which is written only when asked (``PipelineConfig.record``)
 - ``train``: ``model`` (cvae | top1), ``steps``, ``batch``, ``seed``, ``lr``, ``out``, ``model_config``
   (ModelConfig fields), ``rollout_every``, ``rollout_episodes``, ``rollout_seed``,
-  ``rollout_perception`` — trains on the last
+  ``rollout_perception``, ``val_fraction`` — trains on the last
   tag stage's frozen version (rollouts on the last build-assets stage's assets)
 - ``evaluate``: ``asset``, ``robot``, ``arms``, ``order``, ``runs``, ``seed``, ``attempts``, ``perception``
   (estimated | oracle), ``depth_noise``, ``track_period``, ``out`` — evaluates the last train stage's
   checkpoint
 - ``view``: ``episode``, ``save`` — an .rrd of one episode of the last tagged dataset
+
+A setting a stage kind does not know is refused when the file is loaded (:func:`unknown_setting`).
 
 Context keys a stage reads: ``workdir``, ``outputs`` (earlier stages' outputs, in order),
 ``resuming`` (this stage was interrupted with the same inputs), ``progress(done, total)``,
@@ -66,7 +68,25 @@ class Stage:
     run: Callable[[dict, dict], dict]  # (settings, context) -> outputs incl. "_hash" (and an optional "note")
     still_there: Callable[[dict, dict, dict], bool]
     summary: Callable[[dict], dict]  # outputs -> {made, where, figure, open}
+    settings: tuple[str, ...] = ()  # the settings it reads (besides ``kind``)
     refresh: Callable[[dict, dict, dict], dict] | None = None  # on a skip: (settings, context, outputs) -> updates
+
+
+RENAMED = {("evaluate", "estimator"): 'perception = "estimated" | "oracle"'}  # old setting -> its new form
+
+
+def unknown_setting(kind: str, st: dict) -> str | None:
+    """Why a stage's settings are refused: the first one its kind does not read (None: all known)."""
+    unknown = sorted(set(st) - {"kind", *STAGES[kind].settings})
+    if not unknown:
+        return None
+    hint = f" (renamed: {RENAMED[kind, unknown[0]]})" if (kind, unknown[0]) in RENAMED else ""
+    return f"{kind} stage: unknown setting {unknown[0]!r}{hint}; known: {', '.join(STAGES[kind].settings)}"
+
+
+def _check(kind: str, st: dict) -> None:
+    if (why := unknown_setting(kind, st)) is not None:
+        raise VmaoError(why)
 
 
 # ---------------------------------------------------------------- build-assets
@@ -109,9 +129,7 @@ def _explore(st: dict, ctx: dict) -> dict:
 
     assets = Path(_last(ctx, "build-assets")["assets_dir"])
     location = _path(ctx, st["dataset"])
-    unknown = set(st) - set(EXPLORE_KEYS) - {"kind", "dataset"}
-    if unknown:
-        raise VmaoError(f"explore stage: unknown setting {sorted(unknown)[0]!r}")
+    _check("explore", st)
     kw = {k: st[k] for k in EXPLORE_KEYS if k in st}
     scratch = location.with_name(location.name + ".recomputing")
     if ctx["resuming"] and scratch.exists():
@@ -286,20 +304,19 @@ def _train_summary(o: dict) -> dict:
             "open": f"rerun {o['rrd']}" if o.get("rrd") else ""}
 
 
+EVALUATE_KEYS = ("asset", "robot", "arms", "order", "runs", "seed", "attempts", "perception", "depth_noise",
+                 "track_period", "workers", "scan_points", "scan_width", "scan_height")
+
+
 def _evaluate(st: dict, ctx: dict) -> dict:
     from vmao_data.evaluate import EvaluateConfig, evaluate
 
-    keys = ("asset", "robot", "arms", "order", "runs", "seed", "attempts", "perception", "depth_noise",
-            "track_period", "workers", "scan_points", "scan_width", "scan_height")
-    unknown = set(st) - set(keys) - {"kind", "out"}
-    if unknown:
-        name = sorted(unknown)[0]
-        hint = " (renamed: perception = \"estimated\" | \"oracle\")" if name == "estimator" else ""
-        raise VmaoError(f"evaluate stage: unknown setting {name!r}{hint}")
+    _check("evaluate", st)
     ckpt = _last(ctx, "train")["checkpoint"]
     assets = Path(_last(ctx, "build-assets")["assets_dir"])
     out = _path(ctx, st.get("out", "evaluation"))
-    cfg = EvaluateConfig(checkpoint=Path(ckpt), out=out, assets_dir=assets, **{k: st[k] for k in keys if k in st})
+    cfg = EvaluateConfig(checkpoint=Path(ckpt), out=out, assets_dir=assets,
+                         **{k: st[k] for k in EVALUATE_KEYS if k in st})
     ctx["progress"](0, cfg.runs)
     r = evaluate(cfg, on_run=ctx["progress"])
     return {"out": str(out), "table": str(r.table_md), "cell": r.cell, "runs": r.runs, "successes": r.successes,
@@ -341,11 +358,13 @@ def _view_summary(o: dict) -> dict:
             "figure": f"stored {o['stored_cause']}, {replay[o['cause_matches']]}", "open": f"rerun {o['rrd']}"}
 
 
+TRAIN_KEYS = ("model", "steps", "batch", "seed", "lr", "out", "model_config", "val_fraction", "rollout_every",
+              "rollout_episodes", "rollout_seed", "rollout_perception")
 STAGES: dict[str, Stage] = {
-    "build-assets": Stage(_build_assets, _assets_there, _assets_summary),
-    "explore": Stage(_explore, _dataset_there, _explore_summary),
-    "tag": Stage(_tag, _tag_there, _tag_summary, _tag_refresh),
-    "train": Stage(_train, _train_there, _train_summary),
-    "evaluate": Stage(_evaluate, _evaluate_there, _evaluate_summary),
-    "view": Stage(_view, _view_there, _view_summary),
+    "build-assets": Stage(_build_assets, _assets_there, _assets_summary, ("out", "catalog", "partnet_root", "ids")),
+    "explore": Stage(_explore, _dataset_there, _explore_summary, ("dataset", *EXPLORE_KEYS)),
+    "tag": Stage(_tag, _tag_there, _tag_summary, ("dataset", "tag", "publish"), _tag_refresh),
+    "train": Stage(_train, _train_there, _train_summary, TRAIN_KEYS),
+    "evaluate": Stage(_evaluate, _evaluate_there, _evaluate_summary, (*EVALUATE_KEYS, "out")),
+    "view": Stage(_view, _view_there, _view_summary, ("episode", "save")),
 }
