@@ -548,6 +548,21 @@ def evaluate_cmd(
          f"[{100 * r.interval[0]:.1f}, {100 * r.interval[1]:.1f}]; table: {r.table_md}")
 
 
+@app.command("table")
+@cli_errors
+def table_cmd(
+    evaluation: Path = typer.Argument(..., metavar="EVALUATION_DIR", help="An evaluation folder (evaluate --out)."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object (the files and the Markdown)."),
+):
+    """Table 1 in the paper's layout beside the paper's numbers: writes DIR/table1.md and DIR/table1.csv from the
+    folder's current cells and prints the Markdown."""
+    from vmao_data.paper_table import write_paper_table
+
+    md, csv = write_paper_table(evaluation)
+    text = md.read_text()
+    emit({"table": str(md), "csv": str(csv), "markdown": text}, as_json, text.rstrip())
+
+
 @app.command("view")
 @cli_errors
 def view_cmd(

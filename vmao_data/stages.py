@@ -19,6 +19,9 @@ Stage kinds and their settings (paths are relative to the work folder unless abs
   (estimated | oracle), ``depth_noise``, ``track_period``, ``out`` — evaluates the last train stage's
   checkpoint
 - ``view``: ``episode``, ``save`` — an .rrd of one episode of the last tagged dataset
+- ``table``: ``evaluation`` (default "evaluation", the evaluate stages' default ``out``) — Table 1
+  in the paper's layout beside the paper's numbers, ``table1.md`` and ``table1.csv`` in that folder
+  (:mod:`vmao_data.paper_table`), from its current cells
 
 A setting a stage kind does not know is refused when the file is loaded (:func:`unknown_setting`).
 
@@ -358,6 +361,33 @@ def _view_summary(o: dict) -> dict:
             "figure": f"stored {o['stored_cause']}, {replay[o['cause_matches']]}", "open": f"rerun {o['rrd']}"}
 
 
+# ---------------------------------------------------------------- table
+
+
+def _table(st: dict, ctx: dict) -> dict:
+    import pyarrow.csv as pacsv
+
+    from vmao_data.paper_table import write_paper_table
+
+    _check("table", st)
+    folder = _path(ctx, st.get("evaluation", "evaluation"))
+    md, csv = write_paper_table(folder)
+    rows = pacsv.read_csv(csv).to_pylist()
+    return {"evaluation": str(folder), "table": str(md), "csv": str(csv), "cells": [r["cell"] for r in rows],
+            "assets": sorted({r["asset"] for r in rows}), "modes": sorted({r["perception_mode"] for r in rows}),
+            "_hash": stage_hash({"md": sha256_file(md), "csv": sha256_file(csv)})}
+
+
+def _table_there(st: dict, ctx: dict, outputs: dict) -> bool:
+    return Path(outputs["table"]).is_file() and Path(outputs["csv"]).is_file()
+
+
+def _table_summary(o: dict) -> dict:
+    return {"made": "Table 1 beside the paper's", "where": o["table"],
+            "figure": f"{len(o['cells'])} cells: {', '.join(o['assets'])} ({', '.join(o['modes'])})",
+            "open": f"vmao-data table {o['evaluation']}"}
+
+
 TRAIN_KEYS = ("model", "steps", "batch", "seed", "lr", "out", "model_config", "val_fraction", "rollout_every",
               "rollout_episodes", "rollout_seed", "rollout_perception")
 STAGES: dict[str, Stage] = {
@@ -367,4 +397,5 @@ STAGES: dict[str, Stage] = {
     "train": Stage(_train, _train_there, _train_summary, TRAIN_KEYS),
     "evaluate": Stage(_evaluate, _evaluate_there, _evaluate_summary, (*EVALUATE_KEYS, "out")),
     "view": Stage(_view, _view_there, _view_summary, ("episode", "save")),
+    "table": Stage(_table, _table_there, _table_summary, ("evaluation",)),
 }

@@ -82,14 +82,14 @@ def test_evaluate_refuses_zero_attempts_and_another_asset(catalog_assets, checkp
 
 
 def _cell(out, name, checkpoint, sha, asset="pliers_b", trained_on="pliers_b", method="V-MAO", wins=(True, False),
-          mode="estimated"):
+          mode="estimated", order="sequential", robot="sawyer"):
     import pyarrow as pa
 
     (out / "cells").mkdir(parents=True, exist_ok=True)
     perception = {} if mode is None else {"perception": mode.split("-")[0], "perception_mode": mode,
                                           "depth_noise_m": 0.002 if "depth" in mode else 0.0}
-    rows = [{"run": i, "success": w, "cause": "success" if w else "no_path", "robot": "sawyer", "method": method,
-             "order": "sequential", "asset": asset, "checkpoint": str(checkpoint), "checkpoint_step": 10,
+    rows = [{"run": i, "success": w, "cause": "success" if w else "no_path", "robot": robot, "method": method,
+             "order": order, "asset": asset, "checkpoint": str(checkpoint), "checkpoint_step": 10,
              "trained_on": trained_on, "snapshot_id": "SNAP", **perception,
              **({} if sha is None else {"checkpoint_sha256": sha})}
             for i, w in enumerate(wins)]
