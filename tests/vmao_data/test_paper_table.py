@@ -1,8 +1,9 @@
 """Table 1 in the paper's layout: the paper's numbers as printed, counts from the recorded runs, the
-``table`` stage and command."""
+``table`` stage and command, and pipelines/paper-small.toml."""
 
 import json
 import re
+import sys
 from pathlib import Path
 
 import pyarrow.csv as pacsv
@@ -215,3 +216,41 @@ def test_the_table_command(tmp_path):
     res = CliRunner().invoke(app, ["table", str(tmp_path / "empty")])
     assert res.exit_code == 2 and "holds no evaluated cells" in res.output
     assert not (tmp_path / "empty" / "table1.md").exists()
+
+
+# ---------------------------------------------------------------- pipelines/paper-small.toml
+
+
+def test_the_paper_small_pipeline_is_valid_and_fills_one_table():
+    from vmao_data.pipeline import load_pipeline
+
+    file = REPO / "pipelines" / "paper-small.toml"
+    stages = load_pipeline(file)["stage"]  # every kind and every setting known
+    sys.path.insert(0, str(REPO / "scripts"))
+    try:
+        import paper_pipelines
+    finally:
+        sys.path.remove(str(REPO / "scripts"))
+    assert file.read_text() == paper_pipelines.small(), "pipelines/paper-small.toml: run scripts/paper_pipelines.py"
+    kinds = [s["kind"] for s in stages]
+    assert kinds[0] == "build-assets" and kinds.count("build-assets") == 1 and kinds[-1] == "table"
+    assert stages[0]["catalog"] == ["pliers_b", "laptop_c"]
+    evaluations, explored, trained = [], None, []
+    for s in stages[1:-1]:
+        if s["kind"] == "explore":
+            assert {k: s[k] for k in ("successes", "max_trials", "batch_size", "workers", "scan_points", "seed")} == {
+                "successes": 40, "max_trials": 200, "batch_size": 8, "workers": 2, "scan_points": 2048, "seed": 0}
+            explored, trained = s, []
+        elif s["kind"] == "tag":
+            assert s["dataset"] == explored["dataset"] and s["tag"] == "small-v1" and "publish" not in s
+        elif s["kind"] == "train":
+            assert (s["steps"], s["batch"]) == (1200, 2)
+            trained.append(s["model"])
+        else:
+            assert s["kind"] == "evaluate" and "out" not in s and "perception" not in s  # one folder, the default
+            assert (s["asset"], s["order"]) == (explored["asset"], explored["order"]) and s["robot"] == "sawyer"
+            assert (s["runs"], s["workers"], s["scan_points"]) == (50, 2, 2048)
+            evaluations.append((s["asset"], s["order"], trained[-1]))
+    assert sorted(evaluations) == sorted((a, o, m) for a in ("pliers_b", "laptop_c") for o in ("sequential", "parallel")
+                                         for m in ("cvae", "top1"))
+    assert stages[-1]["evaluation"] == "evaluation"  # the evaluate stages' default out
