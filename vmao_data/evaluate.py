@@ -4,7 +4,8 @@
 ``(seed, r)``), scan it, estimate the part poses from the scan, sample contact tuples for each part
 from the model (inside that part's affordance region of the scan, two points the gripper can close
 on: the width range of the asset's seed demos), convert them into the part frames with the
-*estimated* poses, and execute.
+*estimated* poses, turn each pair to close along its faces' normals (the part model's; a pair of
+scan points on the two sides of a handle is rarely straight across it), and execute.
 
 Perception (``EvaluateConfig.perception``, ``--perception``), what the run knows of the object:
 
@@ -214,6 +215,7 @@ class _GroupSampler:
         self.geometry = ObjectGeometry(scene)
         self.cloud = CanonicalCloud.load(scene.asset)  # the mask's posed models; the estimates' ADD
         self.width = grasp_width_of(scene.asset)
+        self._part_trees: dict[int, tuple] = {}  # part -> (cKDTree of its canonical points, their normals)
         self.max_rise = on_table_rise(scene.asset)
         self.renderer = RGBDRenderer(scene.model, cfg.scan_width, cfg.scan_height)
         self.scans, self.observed, self.maps = [], [], []  # per scan drawn on in the current attempt
@@ -314,13 +316,39 @@ class _GroupSampler:
         return out
 
     def contact(self, part: int, draw: tuple[np.ndarray, np.ndarray], a: int):
-        """Draw ``a`` as a :class:`ContactTuple` in the part frame of the latest scan's estimate."""
+        """Draw ``a`` as a :class:`ContactTuple` in the part frame of the latest scan's estimate,
+        turned to close along its faces' normals (:meth:`antipodal`); its indices are the drawn scan
+        points'."""
         from vmao_data.control import ContactTuple
 
         T = self.observed[-1].poses[part]
         idx, pts = draw
         f1, f2 = (T[:3, :3].T @ (pts[a, k].astype(np.float64) - T[:3, 3]) for k in (0, 1))
+        f1, f2 = self.antipodal(part, f1, f2)
         return ContactTuple(part, f1, f2, int(idx[a, 0]), int(idx[a, 1]))
+
+    def antipodal(self, part: int, f1: np.ndarray, f2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The pair (part frame, [3] each) turned to close along its faces' normals: about its
+        midpoint, along the mean of finger 2's outward normal and the reverse of finger 1's (the
+        part model's, at the nearest canonical points), as far apart along that axis as the points
+        were. Scan points are ~1 cm apart on a 2048-point scan, so a sampled pair on the two sides
+        of a handle is rarely straight across it; a gripper closing along the tilted line yaws, one
+        pad lands off the handle and the hands come closer to each other."""
+        from scipy.spatial import cKDTree
+
+        if part not in self._part_trees:
+            mine = self.cloud.part == part
+            self._part_trees[part] = (cKDTree(self.cloud.xyz[mine].astype(np.float64)),
+                                      self.cloud.normal[mine].astype(np.float64))
+        tree, normals = self._part_trees[part]
+        n1, n2 = normals[tree.query(np.stack([f1, f2]))[1]]
+        axis = n2 - n1
+        length = float(np.sqrt((axis * axis).sum()))
+        if length < 1e-6:  # normals the same way: not a pinch across faces; keep the pair as drawn
+            return f1, f2
+        axis = axis / length
+        mid, half = (f1 + f2) / 2, float(((f2 - f1) * axis).sum()) / 2
+        return mid - half * axis, mid + half * axis
 
     def before_group(self, contacts_of_arm):
         """The ``before_group`` hook: a fresh scan of ``sim.d`` (the controller's own when it has just

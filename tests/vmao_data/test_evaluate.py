@@ -289,3 +289,38 @@ def test_a_scan_icp_cannot_fit_ends_the_run_as_perception_failed(catalog_assets,
     run = json.loads((out / "episodes" / r.cell / "run_0000.json").read_text())
     assert run["outcome"]["cause"] == "perception_failed" and "only 3 observed points" in run["outcome"]["detail"]
     assert np.load(out / "episodes" / r.cell / run["probability"])["xyz"].shape == (0, N, 3)
+
+
+def test_a_drawn_pair_is_turned_to_close_along_its_faces_normals(catalog_assets, checkpoint):
+    """A seed demo's pinch straight across a pliers_b handle, its fingers moved 4 mm along the handle
+    either way (a pair of scan points on the two sides, 20 degrees off straight): the contact tuple
+    closes straight across again, about the same midpoint, the fingers as far apart along the
+    faces' normals as they were."""
+    from pathlib import Path
+
+    from vmao_data.evaluate import _GroupSampler
+    from vmao_data.scene import SceneConfig, build_scene
+    from vmao_model.checkpoint import load_model
+
+    scene = build_scene(SceneConfig(asset="pliers_b", assets_dir=catalog_assets, robot="sawyer", seed=3))
+    sampler = _GroupSampler(EvaluateConfig(checkpoint=Path("none"), asset="pliers_b", out=Path("."),
+                                           perception="oracle", scan_points=N, scan_width=160, scan_height=120),
+                            scene, load_model(checkpoint), 3)
+    try:
+        sampler.scan()
+        T = sampler.observed[-1].poses[1]
+        demo = next(d for d in scene.asset["seed_demos"] if d["part"] == scene.part_names[1])
+        d1, d2 = np.asarray(demo["finger1"]), np.asarray(demo["finger2"])
+        across = (d2 - d1) / np.linalg.norm(d2 - d1)
+        along = np.cross(across, [0.0, 1.0, 0.0])  # in the plane of the plier (part y: its thickness)
+        along /= np.linalg.norm(along)
+        f1, f2 = d1 + 0.004 * along, d2 - 0.004 * along
+        world = np.array([[T[:3, :3] @ f + T[:3, 3] for f in (f1, f2)]], np.float32)
+        c = sampler.contact(1, (np.array([[5, 6]]), world), 0)
+    finally:
+        sampler.close()
+    got = (c.finger2 - c.finger1) / np.linalg.norm(c.finger2 - c.finger1)
+    assert np.degrees(np.arccos(np.clip(got @ across, -1, 1))) < 3.0  # was 19 degrees off
+    np.testing.assert_allclose((c.finger1 + c.finger2) / 2, (d1 + d2) / 2, atol=1e-5)
+    np.testing.assert_allclose(np.linalg.norm(c.finger2 - c.finger1), (f2 - f1) @ got, atol=1e-5)
+    assert (c.index1, c.index2) == (5, 6)
