@@ -31,9 +31,16 @@ seeded by the scene; 0 keeps the scans bit for bit as without it.
 
 Each grasp group draws from the scene it meets (paper 3.2): before a later group plans, the scene
 is scanned again (the earlier groups' parts lifted), poses are estimated on that scan, and the
-group's tuples are drawn on it. A run whose first grasp cannot be planned (IK failed or no path, before any arm moved) samples again, up to
-``attempts``; a planning failure of a later group, after the first has grasped and moved, ends
-the run as a failure. Every number in the table comes from executed episodes.
+group's tuples are drawn on it. The first scan gives ``attempts`` draws per part; their
+combinations are tried in the way a person picks seed demos (``control.demo_contacts``): by the
+room they leave between the hands (``control.HandRoom``), those the grasp planner can realise
+(first group grasped, the later arms left room once it has lifted; planning only, nothing moves)
+first. A run whose first grasp still cannot be planned (IK failed or no path, before any arm
+moved) takes the next combination, up to ``attempts``; a later group takes, of its ``attempts``
+draws on its own scan, the one that leaves the held hands the most room, and a planning failure
+there, after the first group has grasped and moved, ends the run as a failure. A pair's fingers
+are given the order of its part's seed demos (a parallel gripper's fingers are alike; the order
+sets the wrist's turn). Every number in the table comes from executed episodes.
 
 Outputs under ``out/`` (cells accumulate, so several evaluations fill one table). ``MODE`` is the
 perception mode, with the depth noise when there is some: ``estimated``, ``oracle``,
@@ -216,6 +223,8 @@ class _GroupSampler:
         self.cloud = CanonicalCloud.load(scene.asset)  # the mask's posed models; the estimates' ADD
         self.width = grasp_width_of(scene.asset)
         self._part_trees: dict[int, tuple] = {}  # part -> (cKDTree of its canonical points, their normals)
+        self.demo_closing = demo_closing_axes(scene)
+        self.room = None  # control.HandRoom, made on first use (it resets the scene)
         self.max_rise = on_table_rise(scene.asset)
         self.renderer = RGBDRenderer(scene.model, cfg.scan_width, cfg.scan_height)
         self.scans, self.observed, self.maps = [], [], []  # per scan drawn on in the current attempt
@@ -325,7 +334,35 @@ class _GroupSampler:
         idx, pts = draw
         f1, f2 = (T[:3, :3].T @ (pts[a, k].astype(np.float64) - T[:3, 3]) for k in (0, 1))
         f1, f2 = self.antipodal(part, f1, f2)
-        return ContactTuple(part, f1, f2, int(idx[a, 0]), int(idx[a, 1]))
+        i1, i2 = int(idx[a, 0]), int(idx[a, 1])
+        axis = self.demo_closing.get(part)
+        if axis is not None and float(((f2 - f1) * axis).sum()) < 0.0:  # the fingers of a parallel gripper
+            f1, f2, i1, i2 = f2, f1, i2, i1  # are alike: close the way the part's demos close (the wrist's turn)
+        return ContactTuple(part, f1, f2, i1, i2)
+
+    def hand_room(self):
+        from vmao_data.control import HandRoom
+
+        if self.room is None:
+            self.room = HandRoom(self.scene)
+        return self.room
+
+    def roomiest(self, candidates: list[list], held: list) -> list[int]:
+        """Indices into ``candidates`` (per part, its ContactTuples in draw order) of the combination
+        that leaves the hands the most room (:class:`control.HandRoom`, at the latest estimate),
+        also against the ``held`` grasps (ContactTuples of arms already holding); ties: the more
+        probable draws (lower indices)."""
+        import itertools
+
+        poses = self.observed[-1].poses
+        room = self.hand_room()
+        held_world = [c.world(poses[c.part]) for c in held]
+
+        def key(combo):
+            grasps = held_world + [candidates[p][i].world(poses[candidates[p][i].part]) for p, i in enumerate(combo)]
+            return (*room.key(*room.spread(grasps)), sum(combo))
+
+        return list(min(itertools.product(*[range(len(c)) for c in candidates]), key=key))
 
     def antipodal(self, part: int, f1: np.ndarray, f2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The pair (part frame, [3] each) turned to close along its faces' normals: about its
@@ -359,10 +396,14 @@ class _GroupSampler:
             try:
                 scan = self.scan(sim.d, f"group {g}")
                 parts = [contacts_of_arm[k].part for k in group]
-                draws = self.draws(scan, parts, 1, stream=g, on_table=False)  # an earlier group lifted the object
+                # an earlier group lifted the object: no closing-axis limit
+                draws = self.draws(scan, parts, self.cfg.attempts, stream=g, on_table=False)
             except PerceptionFailed as e:  # the run's outcome, not a crash of the evaluation
                 raise EpisodeFailure("perception_failed", f"scan before group {g}: {e}") from None
-            new = {k: self.contact(contacts_of_arm[k].part, draws[contacts_of_arm[k].part], 0) for k in group}
+            candidates = [[self.contact(p, draws[p], a) for a in range(len(draws[p][0]))] for p in parts]
+            held = [c for k, c in enumerate(contacts_of_arm) if k not in group]
+            pick = self.roomiest(candidates, held)
+            new = {k: candidates[j][pick[j]] for j, k in enumerate(group)}
             self.drawn.update({k: (c, len(self.scans) - 1) for k, c in new.items()})
             return new
         return hook
@@ -401,10 +442,67 @@ class ScanPerception:
             raise EpisodeFailure("perception_failed", str(e)) from None
 
 
+def demo_closing_axes(scene) -> dict[int, np.ndarray]:
+    """Per part with seed demos, the mean direction [3] (part frame) from their finger 1 to finger 2."""
+    out = {}
+    for part, name in enumerate(scene.part_names):
+        d = [np.subtract(dm["finger2"], dm["finger1"]) for dm in scene.asset.get("seed_demos", []) if dm["part"] == name]
+        if d:
+            out[part] = np.mean([v / max(float(np.sqrt((v * v).sum())), 1e-12) for v in d], axis=0)
+    return out
+
+
+def _attempt_order(sampler: "_GroupSampler", candidates: list[list], first_group: set[int],
+                   planner=None, arms_of=None) -> list[tuple[int, ...]]:
+    """The draw combinations a run tries in turn (as many as a part has draws), as a person picks
+    seed demos (:func:`control.demo_contacts`): ranked by the room they leave the hands
+    (:class:`control.HandRoom`, at the first scan's estimate; ties: the more probable draws); with
+    a ``planner`` (``GraspPlanner.feasible``, planning only, nothing moves), those whose first group
+    can be grasped leaving the later arms room once it has lifted come first. One combination per
+    choice of the first group's draws. ``arms_of(combo)``: its contact tuples in arm order and
+    (first group's arms, later arms)."""
+    import itertools
+
+    P = len(candidates)
+    combos = list(itertools.product(*[range(len(c)) for c in candidates]))
+    poses = sampler.observed[-1].poses
+    room = sampler.hand_room()
+
+    def key(combo):
+        grasps = [candidates[p][i].world(poses[p]) for p, i in enumerate(combo)]
+        return (*room.key(*room.spread(grasps)), sum(combo))
+
+    def first_of(combo):
+        return tuple(combo[p] for p in range(P) if p in first_group)
+
+    ranked = sorted(combos, key=key)
+    if planner is not None:
+        cache: dict = {}
+        feasible, firsts = set(), set()
+        for combo in ranked:
+            if first_of(combo) in firsts:
+                continue
+            contacts, (group, later) = arms_of(combo)
+            if planner.feasible(group, contacts, later, cache):
+                feasible.add(combo)
+                firsts.add(first_of(combo))
+                if len(firsts) >= max(len(c) for c in candidates):
+                    break
+        ranked = [c for c in ranked if c in feasible] + [c for c in ranked if c not in feasible]
+    order, seen = [], set()
+    for combo in ranked:
+        if first_of(combo) not in seen:
+            seen.add(first_of(combo))
+            order.append(combo)
+    return order[:max(len(c) for c in candidates)]
+
+
 def _run_one(cfg: EvaluateConfig, r: int, cell_dir: Path) -> dict:
     import torch
 
     from vmao_data.control import EpisodeConfig, Outcome, assign_arms, run_episode
+    from vmao_data.control.grasp_planning import GraspPlanner
+    from vmao_data.control.sim import EpisodeSim
     from vmao_data.explore import trial_seed
     from vmao_data.orders import grasp_groups
     from vmao_data.scene import SceneConfig, build_scene
@@ -432,11 +530,22 @@ def _run_one(cfg: EvaluateConfig, r: int, cell_dir: Path) -> dict:
         if outcome is None:
             first_group = set(grasp_groups(cfg.order, len(parts))[0])
             believed = sampler.estimates[0] if sampler.estimated else None  # oracle: the initial truth
-            for a in range(cfg.attempts):
+            candidates = [[sampler.contact(i, draws[i], a) for a in range(cfg.attempts)] for i in parts]
+            groups = grasp_groups(cfg.order, len(parts))
+
+            def arms_of(combo):
+                contacts = assign_arms(scene, [candidates[i][combo[i]] for i in parts], believed)
+                arm_of_part = {c.part: k for k, c in enumerate(contacts)}
+                return contacts, ([arm_of_part[p] for p in groups[0]], [arm_of_part[p] for g in groups[1:] for p in g])
+
+            # the planner reads the run's perception, as the episode's own will
+            plan_sim = EpisodeSim(scene, EpisodeConfig(order=cfg.order, seed=seed), perception=perception)
+            plan_sim.perceive("plan")
+            planner = GraspPlanner(plan_sim)
+            for a, combo in enumerate(_attempt_order(sampler, candidates, first_group, planner, arms_of)):
                 attempts = a + 1
                 sampler.restart()
-                contacts = assign_arms(scene, [sampler.contact(i, draws[i], a if i in first_group else 0)
-                                               for i in parts], believed)
+                contacts = assign_arms(scene, [candidates[i][combo[i]] for i in parts], believed)
                 outcome = run_episode(scene, contacts, EpisodeConfig(order=cfg.order, seed=seed),
                                       before_group=sampler.before_group(contacts), perception=perception)
                 if outcome.cause not in ("ik_failed", "no_path") or moved_before_failure(outcome):

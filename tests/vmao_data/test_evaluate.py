@@ -324,3 +324,44 @@ def test_a_drawn_pair_is_turned_to_close_along_its_faces_normals(catalog_assets,
     np.testing.assert_allclose((c.finger1 + c.finger2) / 2, (d1 + d2) / 2, atol=1e-5)
     np.testing.assert_allclose(np.linalg.norm(c.finger2 - c.finger1), (f2 - f1) @ got, atol=1e-5)
     assert (c.index1, c.index2) == (5, 6)
+
+
+def test_sampled_pairs_close_like_the_demos_and_combinations_leave_the_hands_room(catalog_assets, checkpoint):
+    """On a real pliers_b scene (oracle perception): a pair drawn with its fingers the other way
+    round from the part's seed demos is turned round (a parallel gripper's fingers are alike; the
+    demos fix the wrist's turn), and of two draws for the second part, the one pinched right beside
+    the first part's grasp (no room between the hands) is tried after the one 10 cm away."""
+    from pathlib import Path
+
+    from vmao_data.control import HandRoom
+    from vmao_data.evaluate import _attempt_order, _GroupSampler, demo_closing_axes
+    from vmao_data.scene import SceneConfig, build_scene
+    from vmao_model.checkpoint import load_model
+
+    scene = build_scene(SceneConfig(asset="pliers_b", assets_dir=catalog_assets, robot="sawyer", seed=3))
+    sampler = _GroupSampler(EvaluateConfig(checkpoint=Path("none"), asset="pliers_b", out=Path("."),
+                                           perception="oracle", scan_points=N, scan_width=160, scan_height=120),
+                            scene, load_model(checkpoint), 3)
+    try:
+        sampler.scan()
+        axes = demo_closing_axes(scene)
+        assert sorted(axes) == [0, 1]
+        T = sampler.observed[-1].poses
+        demo = next(d for d in scene.asset["seed_demos"] if d["part"] == scene.part_names[0])
+        world = [T[0][:3, :3] @ np.asarray(demo[k]) + T[0][:3, 3] for k in ("finger2", "finger1")]  # reversed
+        c = sampler.contact(0, (np.array([[7, 9]]), np.array([world], np.float32)), 0)
+        np.testing.assert_allclose(c.finger1, demo["finger1"], atol=1e-6)
+        np.testing.assert_allclose(c.finger2, demo["finger2"], atol=1e-6)
+        assert (c.index1, c.index2) == (9, 7)
+
+        first = sampler.contact(0, (np.array([[0, 1]]), np.array([world], np.float32)), 0)
+        f1, f2 = first.world(T[0])
+        beside, away = (f1 + [0.0, 0.0, 0.0], f2), (f1 + [0.1, 0.1, 0.0], f2 + [0.1, 0.1, 0.0])
+        second = [sampler.contact(1, (np.array([[2, 3]]), np.array([g], np.float32)), 0) for g in (beside, away)]
+        room = HandRoom(scene)
+        assert room.spread([first.world(T[0]), second[0].world(T[1])])[0] < 0.01  # overlapping hands
+        order = _attempt_order(sampler, [[first], second], first_group={0})
+        assert order == [(0, 1)]  # one first-group draw: one attempt, with the roomy second grasp
+        assert _attempt_order(sampler, [[first, first], second], first_group={0, 1})[0] == (0, 1)
+    finally:
+        sampler.close()

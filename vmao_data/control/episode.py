@@ -188,6 +188,44 @@ def assign_arms(scene, part_contacts: list[ContactTuple], poses: np.ndarray | No
     return [part_contacts[best[k]] for k in range(n)]
 
 
+class HandRoom:
+    """How much room two or more grasps leave between the hands, from their contact points alone
+    (world frame, at the scene's initial state): two pinches at the same height on neighbouring
+    plier handles leave no space between the wrists. Used to choose seed demos
+    (:func:`demo_contacts`) and the model's samples (the evaluation) alike."""
+
+    def __init__(self, scene):
+        arms = control_arms(scene)
+        self.d0 = scene.reset()
+        self.half = max(hand_half_extent(scene.model, self.d0, a, 0) for a in arms)  # along the closing axis
+        self.thick = max(hand_half_extent(scene.model, self.d0, a, 1) for a in arms)  # across it
+
+    @staticmethod
+    def _footprint(g) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        f1, f2 = g
+        c = (f2 - f1)[:2] / max(norm((f2 - f1)[:2]), 1e-9)
+        return ((f1 + f2) / 2)[:2], c, np.array([-c[1], c[0]])
+
+    def room(self, g1, g2) -> tuple[float, float]:
+        """(distance between the hands' footprints: segments through the contacts' midpoints along
+        the closing axes, as long as a hand is wide; stagger across the closing axis beyond a hand's
+        thickness, negative while they overlap) of two grasps (finger 1, finger 2) [3] each."""
+        (m1, c1, n1), (m2, c2, _) = self._footprint(g1), self._footprint(g2)
+        half = self.half
+        gap = segment_distance(m1 - half * c1, m1 + half * c1, m2 - half * c2, m2 + half * c2)
+        return gap, abs(((m2 - m1) * n1).sum()) - 2 * self.thick
+
+    def spread(self, grasps) -> tuple[float, float]:
+        """The least (gap, stagger) over every two of ``grasps`` (0, 0 for fewer than two)."""
+        rooms = [self.room(a, b) for i, a in enumerate(grasps) for b in grasps[i + 1:]] or [(0.0, 0.0)]
+        return min(r[0] for r in rooms), min(r[1] for r in rooms)
+
+    @staticmethod
+    def key(gap: float, stagger: float) -> tuple[float, float]:
+        """Sort key, smaller is better: more gap up to ``ENOUGH_ROOM``, then less overlap."""
+        return (-round(min(gap, ENOUGH_ROOM), 4), -round(min(stagger, 0.0), 4))
+
+
 def demo_contacts(scene, demo_choice: int = 0, order: str | None = None) -> list[ContactTuple]:
     """One seed-demo contact tuple per arm (part frame), arms assigned by :func:`assign_arms`.
 
@@ -215,28 +253,11 @@ def demo_contacts(scene, demo_choice: int = 0, order: str | None = None) -> list
     poses = scene.initial.part_poses
     grasps = [[c.world(poses[c.part]) for c in cs] for cs in per_part]  # (finger 1, finger 2) in the world
     combos = list(product(*[range(len(cs)) for cs in per_part]))
-    arms = control_arms(scene)
-    d0 = scene.reset()
-    half = max(hand_half_extent(scene.model, d0, a, 0) for a in arms)  # along the closing axis
-    thick = max(hand_half_extent(scene.model, d0, a, 1) for a in arms)  # across it
-
-    def footprint(g) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        f1, f2 = g
-        c = (f2 - f1)[:2] / max(norm((f2 - f1)[:2]), 1e-9)
-        return ((f1 + f2) / 2)[:2], c, np.array([-c[1], c[0]])
-
-    def room(g1, g2) -> tuple[float, float]:
-        """(distance between the hands' footprints: segments through the contacts' midpoints along
-        the closing axes, as long as a hand is wide; stagger across the closing axis beyond a hand's
-        thickness, negative while they overlap)."""
-        (m1, c1, n1), (m2, c2, _) = footprint(g1), footprint(g2)
-        gap = segment_distance(m1 - half * c1, m1 + half * c1, m2 - half * c2, m2 + half * c2)
-        return gap, abs(((m2 - m1) * n1).sum()) - 2 * thick
+    room = HandRoom(scene)
+    d0 = room.d0
 
     def spread(combo) -> tuple[float, float]:
-        gs = [grasps[p][i] for p, i in enumerate(combo)]
-        rooms = [room(a, b) for i, a in enumerate(gs) for b in gs[i + 1:]] or [(0.0, 0.0)]
-        return min(r[0] for r in rooms), min(r[1] for r in rooms)
+        return room.spread([grasps[p][i] for p, i in enumerate(combo)])
 
     com = object_com(scene, d0)
 
@@ -249,7 +270,7 @@ def demo_contacts(scene, demo_choice: int = 0, order: str | None = None) -> list
     keys = {}
     for c in combos:
         gap, stagger = spread(c)
-        keys[c] = (-round(min(gap, ENOUGH_ROOM), 4), -round(min(stagger, 0.0), 4), round(off_centre(c), 4))
+        keys[c] = (*HandRoom.key(gap, stagger), round(off_centre(c), 4))
     ranked = sorted(combos, key=keys.get)  # stable: ties keep the demo order
     top = keys[ranked[0]]
     best = [c for c in ranked if keys[c][0] <= top[0] + 1e-4 and keys[c][1] <= top[1] + 1e-4
