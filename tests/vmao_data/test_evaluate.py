@@ -291,21 +291,27 @@ def test_a_scan_icp_cannot_fit_ends_the_run_as_perception_failed(catalog_assets,
     assert np.load(out / "episodes" / r.cell / run["probability"])["xyz"].shape == (0, N, 3)
 
 
-def test_a_drawn_pair_is_turned_to_close_along_its_faces_normals(catalog_assets, checkpoint):
-    """A seed demo's pinch straight across a pliers_b handle, its fingers moved 4 mm along the handle
-    either way (a pair of scan points on the two sides, 20 degrees off straight): the contact tuple
-    closes straight across again, about the same midpoint, the fingers as far apart along the
-    faces' normals as they were."""
+def _pliers_sampler(assets, checkpoint):
+    """A pliers_b scene (seed 3) and an oracle-perception sampler with the tiny model, scanned once."""
     from pathlib import Path
 
     from vmao_data.evaluate import _GroupSampler
     from vmao_data.scene import SceneConfig, build_scene
     from vmao_model.checkpoint import load_model
 
-    scene = build_scene(SceneConfig(asset="pliers_b", assets_dir=catalog_assets, robot="sawyer", seed=3))
+    scene = build_scene(SceneConfig(asset="pliers_b", assets_dir=assets, robot="sawyer", seed=3))
     sampler = _GroupSampler(EvaluateConfig(checkpoint=Path("none"), asset="pliers_b", out=Path("."),
                                            perception="oracle", scan_points=N, scan_width=160, scan_height=120),
                             scene, load_model(checkpoint), 3)
+    return scene, sampler
+
+
+def test_a_drawn_pair_is_turned_to_close_along_its_faces_normals(catalog_assets, checkpoint):
+    """A seed demo's pinch straight across a pliers_b handle, its fingers moved 4 mm along the handle
+    either way (a pair of scan points on the two sides, 20 degrees off straight): the contact tuple
+    closes straight across again, about the same midpoint, the fingers as far apart along the
+    faces' normals as they were."""
+    scene, sampler = _pliers_sampler(catalog_assets, checkpoint)
     try:
         sampler.scan()
         T = sampler.observed[-1].poses[1]
@@ -331,17 +337,10 @@ def test_sampled_pairs_close_like_the_demos_and_combinations_leave_the_hands_roo
     round from the part's seed demos is turned round (a parallel gripper's fingers are alike; the
     demos fix the wrist's turn), and of two draws for the second part, the one pinched right beside
     the first part's grasp (no room between the hands) is tried after the one 10 cm away."""
-    from pathlib import Path
-
     from vmao_data.control import HandRoom
-    from vmao_data.evaluate import _attempt_order, _GroupSampler, demo_closing_axes
-    from vmao_data.scene import SceneConfig, build_scene
-    from vmao_model.checkpoint import load_model
+    from vmao_data.evaluate import _attempt_order, demo_closing_axes
 
-    scene = build_scene(SceneConfig(asset="pliers_b", assets_dir=catalog_assets, robot="sawyer", seed=3))
-    sampler = _GroupSampler(EvaluateConfig(checkpoint=Path("none"), asset="pliers_b", out=Path("."),
-                                           perception="oracle", scan_points=N, scan_width=160, scan_height=120),
-                            scene, load_model(checkpoint), 3)
+    scene, sampler = _pliers_sampler(catalog_assets, checkpoint)
     try:
         sampler.scan()
         axes = demo_closing_axes(scene)
