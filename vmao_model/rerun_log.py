@@ -14,7 +14,7 @@ Entities, on the ``step`` timeline:
   ``val/scene{i}/top1/finger{1,2}`` instead.
 - ``val/z_spread_m`` (CVAE): at each validation, the mean distance between the fixed codes' most
   probable contact points over the logged scenes (:func:`vmao_model.sampling.argmax_spread`): 0
-  when every code decodes to the same contacts (the latent is ignored).
+  when every code decodes to the same contacts (the latent is ignored). In the recording only.
 
 Rollouts (:mod:`vmao_model.rollout`), on the ``step`` timeline at each rollout step:
 

@@ -487,9 +487,9 @@ def train(cfg: TrainConfig, on_step: Callable[[int, int, dict], None] | None = N
                             if codes is not None and len(codes) > 1:
                                 z = torch.as_tensor(np.stack([maps[f"z{j}"] for j in range(len(codes))]))
                                 spreads.append(argmax_spread(z, lb.xyz[0].cpu()))
-                        if spreads:  # 0: every fixed code decodes to the same contacts
-                            history["val"][-1]["z_spread_m"] = float(np.mean(spreads))
-                            recording.scalars(done, {"val/z_spread_m": history["val"][-1]["z_spread_m"]})
+                        if spreads:  # 0: every fixed code decodes to the same contacts (recording only:
+                            # the history, and so the checkpoint, must not depend on whether one is made)
+                            recording.scalars(done, {"val/z_spread_m": float(np.mean(spreads))})
                     timing["log_s"] += time.perf_counter() - t4
                 due = plan is not None and _rollout_due(cfg, done)
                 if done % cfg.checkpoint_every == 0 or done == cfg.steps or due:

@@ -300,6 +300,8 @@ def test_a_checkpoint_refuses_another_snapshot(tmp_path, tiny_config):
 
 
 def test_rrd_opens_with_rerun_cli_and_holds_curves_and_maps(overfit_run):
+    import rerun as rr
+
     _, r = overfit_run
     rerun = shutil.which("rerun")
     assert rerun, "the rerun CLI (rerun-sdk) is not on PATH"
@@ -312,9 +314,10 @@ def test_rrd_opens_with_rerun_cli_and_holds_curves_and_maps(overfit_run):
             "/val/scene0/rgb", "/val/scene0/contacts", "/val/scene1/label/finger2", "/val/z_spread_m"}
     want |= {f"/val/scene{i}/{m}/finger{k}" for i in (0, 1) for m in ("z0", "z1", "z2", "posterior") for k in (1, 2)}
     assert want <= entities, sorted(want - entities)
-    metrics = json.loads((r.checkpoint.parent / "metrics.json").read_text())
-    spreads = [v["z_spread_m"] for v in metrics["val"]]
-    assert spreads and all(0.0 <= s < 1.0 for s in spreads)  # metres between the codes' argmax contacts
+    spread = rr.dataframe.load_recording(str(r.rrd)).view(index="step", contents="/val/z_spread_m") \
+        .select().read_all()
+    values = [v[0] for v in spread.column("/val/z_spread_m:Scalar").to_pylist() if v]
+    assert values and all(0.0 <= v < 1.0 for v in values)  # metres between the codes' argmax contacts
 
 
 def test_top1_logs_its_map(dataset, tmp_path, tiny_config):
