@@ -224,7 +224,7 @@ class _GroupSampler:
         self.width = grasp_width_of(scene.asset)
         self._part_trees: dict[int, tuple] = {}  # part -> (cKDTree of its canonical points, their normals)
         self.demo_closing = demo_closing_axes(scene)
-        self.room = None  # control.HandRoom, made on first use (it resets the scene)
+        self.room = None  # control.HandRoom, made on first use (a fresh MjData at the initial state)
         self.max_rise = on_table_rise(scene.asset)
         self.renderer = RGBDRenderer(scene.model, cfg.scan_width, cfg.scan_height)
         self.scans, self.observed, self.maps = [], [], []  # per scan drawn on in the current attempt
@@ -341,6 +341,7 @@ class _GroupSampler:
         return ContactTuple(part, f1, f2, i1, i2)
 
     def hand_room(self):
+        """The run's :class:`control.HandRoom` (hand extents measured once per run)."""
         from vmao_data.control import HandRoom
 
         if self.room is None:
