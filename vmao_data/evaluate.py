@@ -348,11 +348,11 @@ class _GroupSampler:
             self.room = HandRoom(self.scene)
         return self.room
 
-    def roomiest(self, candidates: list[list], held: list) -> list[int]:
-        """Indices into ``candidates`` (per part, its ContactTuples in draw order) of the combination
-        that leaves the hands the most room (:class:`control.HandRoom`, at the latest estimate),
-        also against the ``held`` grasps (ContactTuples of arms already holding); ties: the more
-        probable draws (lower indices)."""
+    def by_room(self, candidates: list[list], held: list = ()) -> list[tuple[int, ...]]:
+        """Every combination of ``candidates`` (per part, its ContactTuples in draw order; a
+        combination: one index per part), best first: by the room it leaves the hands
+        (:class:`control.HandRoom`, at the latest estimate), also against the ``held`` grasps
+        (ContactTuples of arms already holding); ties: the more probable draws (lower indices)."""
         import itertools
 
         poses = self.observed[-1].poses
@@ -363,7 +363,7 @@ class _GroupSampler:
             grasps = held_world + [candidates[p][i].world(poses[candidates[p][i].part]) for p, i in enumerate(combo)]
             return (*room.key(*room.spread(grasps)), sum(combo))
 
-        return list(min(itertools.product(*[range(len(c)) for c in candidates]), key=key))
+        return sorted(itertools.product(*[range(len(c)) for c in candidates]), key=key)  # stable
 
     def antipodal(self, part: int, f1: np.ndarray, f2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The pair (part frame, [3] each) turned to close along its faces' normals: about its
@@ -403,7 +403,7 @@ class _GroupSampler:
                 raise EpisodeFailure("perception_failed", f"scan before group {g}: {e}") from None
             candidates = [[self.contact(p, draws[p], a) for a in range(len(draws[p][0]))] for p in parts]
             held = [c for k, c in enumerate(contacts_of_arm) if k not in group]
-            pick = self.roomiest(candidates, held)
+            pick = self.by_room(candidates, held)[0]
             new = {k: candidates[j][pick[j]] for j, k in enumerate(group)}
             self.drawn.update({k: (c, len(self.scans) - 1) for k, c in new.items()})
             return new
@@ -462,21 +462,12 @@ def _attempt_order(sampler: "_GroupSampler", candidates: list[list], first_group
     can be grasped leaving the later arms room once it has lifted come first. One combination per
     choice of the first group's draws. ``arms_of(combo)``: its contact tuples in arm order and
     (first group's arms, later arms)."""
-    import itertools
-
     P = len(candidates)
-    combos = list(itertools.product(*[range(len(c)) for c in candidates]))
-    poses = sampler.observed[-1].poses
-    room = sampler.hand_room()
-
-    def key(combo):
-        grasps = [candidates[p][i].world(poses[p]) for p, i in enumerate(combo)]
-        return (*room.key(*room.spread(grasps)), sum(combo))
 
     def first_of(combo):
         return tuple(combo[p] for p in range(P) if p in first_group)
 
-    ranked = sorted(combos, key=key)
+    ranked = sampler.by_room(candidates)
     if planner is not None:
         cache: dict = {}
         feasible, firsts = set(), set()
