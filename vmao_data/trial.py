@@ -67,28 +67,51 @@ def trial_seed(seed: int, i: int) -> int:
 
 
 def perturb_contacts(rng: np.random.Generator, tuple_: PartTuple, cloud: dict, radius: float) -> PartTuple:
-    """Algorithm 1's inner loop: each finger point moves to a random point of its part's canonical
-    cloud within ``radius`` inside the affordance region (the nearest such point if none is that
-    close). ``cloud``: ``points.npz`` arrays (part-frame xyz, normal, part, affordance).
+    """Algorithm 1's inner loop, per part: finger 1 moves to a random point of its part's canonical
+    cloud within ``radius`` inside the affordance region, on its face (:func:`pinch_face`; the
+    nearest such point if none is that close); finger 2 follows it, keeping the pair's offset
+    (:func:`follower_offset`). Always finger 1: a replay then knows which stored point is the
+    canonical one (:func:`vmao_data.view.sources.replay_contacts`). ``cloud``: ``points.npz`` arrays
+    (part-frame xyz, normal, part, affordance). So a perturbed pinch is a seed demo's, moved.
 
-    One refinement of the paper's wording: the neighbourhood is taken on the face the finger
-    touches (surface normal within 45 degrees of the normal at the original point). On a 12 mm
-    plier handle a 1 cm ball also reaches the top face, where a finger pair stops being a grasp;
-    this keeps the exploration about where the fingers go, not whether they oppose each other.
+    Two refinements of the paper's wording, both about keeping a pinch a pinch:
+
+    - the neighbourhood is taken on the face the finger touches: on a 12 mm plier handle a 1 cm
+      ball also reaches the top face, where a finger pair stops being a grasp;
+    - the fingers do not move independently: on a 10 mm laptop lid two fingers moved up to 1 cm
+      each along the faces close along a line tilted by up to 63 degrees, and the gripper, which
+      closes straight, misses (laptop_c, 1 cm: 2 successes in 200 trials, both seed demos). Nor
+      can the other finger take the canonical point across: a laptop's affordance region holds a
+      point per ~13 mm of face.
     """
     out = []
-    for part, fingers in enumerate(tuple_):
+    for part, (f1, f2) in enumerate(tuple_):
         idx = np.flatnonzero((cloud["part"] == part) & cloud["affordance"])
         pts = cloud["xyz"][idx].astype(np.float64)
         nrm = cloud["normal"][idx].astype(np.float64)
-        moved = []
-        for f in fingers:
-            d = np.linalg.norm(pts - f, axis=1)
-            n0 = nrm[np.argmin(d)]
-            near = np.flatnonzero((d < radius) & ((nrm * n0).sum(1) > SAME_FACE_COS))  # not a BLAS gemv
-            moved.append(pts[rng.choice(near)] if len(near) else pts[np.argmin(d)])
-        out.append((moved[0], moved[1]))
+        d = np.linalg.norm(pts - f1, axis=1)
+        face = pinch_face(nrm, f1 - f2)
+        if not face.any():  # no point faces the way this finger presses: its nearest points then
+            face[:] = True
+        near = np.flatnonzero((d < radius) & face)
+        j = int(rng.choice(near)) if len(near) else int(np.argmin(np.where(face, d, np.inf)))
+        out.append((pts[j], pts[j] + follower_offset(f2 - f1)))
     return out
+
+
+def follower_offset(offset: np.ndarray) -> np.ndarray:
+    """The offset [3] (part frame, m) at which finger 2 follows finger 1: the pair's, rounded to 1 um, so that a replay recovers it exactly from the float32 points a
+    dataset stores (:func:`vmao_data.view.sources.replay_contacts`)."""
+    return np.round(offset, 6)
+
+
+def pinch_face(nrm: np.ndarray, outward: np.ndarray) -> np.ndarray:
+    """[M] bool: the points (outward normals ``nrm`` [M, 3]) of the face a finger of a pinch
+    touches, ``outward`` [3] pointing from the other finger to it: normals within 45 degrees of it.
+    Taken from the pair, not from the nearest cloud point: a seed demo sits at a plate's edge,
+    where the nearest point may lie on the rim, not on the face the finger presses."""
+    u = outward / max(float(np.sqrt((outward * outward).sum())), 1e-12)
+    return (nrm * u).sum(1) > SAME_FACE_COS  # not a BLAS gemv
 
 
 def demo_pool(asset: dict) -> list[PartTuple]:

@@ -23,19 +23,45 @@ SMALL = dict(asset="pliers_b", successes=50, max_trials=4, batch_size=2, scan_po
              scan_height=120)
 
 
-def test_perturbation_stays_in_the_affordance_region_within_radius(catalog_assets):
+def test_perturbation_moves_a_pinch_within_radius_on_its_faces(catalog_assets):
+    """Finger 1 moves to an affordance point of its part within r; finger 2 keeps the pair's offset."""
     asset = json.loads((catalog_assets / "pliers_b" / "asset.json").read_text())
     asset["dir"] = str(catalog_assets / "pliers_b")
     cloud = dict(np.load(catalog_assets / "pliers_b" / "points.npz"))
     base = demo_pool(asset)[0]
     rng = np.random.default_rng(0)
+    moves = []
     for _ in range(20):
         moved = perturb_contacts(rng, base, cloud, 0.01)
-        for part, (pair, new) in enumerate(zip(base, moved)):
-            for f, g in zip(pair, new):
-                assert np.linalg.norm(f - g) < 0.01
-                hit = np.flatnonzero((np.abs(cloud["xyz"] - g).max(axis=1) < 1e-6))
-                assert len(hit) and cloud["affordance"][hit].all() and (cloud["part"][hit] == part).all()
+        for part, ((f1, f2), (g1, g2)) in enumerate(zip(base, moved)):
+            moves.append(np.linalg.norm(g1 - f1))
+            assert moves[-1] < 0.01
+            hit = np.flatnonzero((np.abs(cloud["xyz"] - g1).max(axis=1) < 1e-6))
+            assert len(hit) and cloud["affordance"][hit].all() and (cloud["part"][hit] == part).all()
+            # finger 2 keeps the seed pair's offset (to 1 um): the pinch is moved, not tilted
+            np.testing.assert_allclose(g2 - g1, f2 - f1, atol=6e-7)
+    assert np.median(moves) > 0.003  # it does move
+
+
+def test_perturbation_keeps_a_laptop_lid_pinch_straight_across():
+    """A pinch across a 10 mm plate whose pinched bottom face is sparse: the old independent moves
+    tilted it; now both fingers move together, and the leading one stays on its own face."""
+    grid = np.stack(np.meshgrid(np.arange(0, 0.1, 0.004), np.arange(0, 0.1, 0.004)), -1).reshape(-1, 2)
+    top = np.c_[grid[:, 0], grid[:, 1], np.full(len(grid), 0.01)]
+    bottom = np.c_[grid[::7, 0], grid[::7, 1], np.zeros(len(grid[::7]))]  # ~1 point per 13 mm
+    rim = np.c_[np.full(25, 0.1), np.linspace(0, 0.1, 25), np.full(25, 0.005)]
+    xyz = np.concatenate([top, bottom, rim])
+    normal = np.concatenate([np.tile([0, 0, 1.0], (len(top), 1)), np.tile([0, 0, -1.0], (len(bottom), 1)),
+                             np.tile([1.0, 0, 0], (len(rim), 1))])
+    cloud = {"xyz": xyz.astype(np.float32), "normal": normal.astype(np.float32),
+             "part": np.zeros(len(xyz), np.int16), "affordance": np.ones(len(xyz), bool)}
+    pinch = [(np.array([0.098, 0.05, 0.01]), np.array([0.098, 0.05, 0.0]))]  # at the rim, like a seed demo
+    rng = np.random.default_rng(1)
+    for _ in range(30):
+        (f1, f2), = perturb_contacts(rng, pinch, cloud, 0.01)
+        np.testing.assert_allclose(f2 - f1, [0, 0, -0.01], atol=1e-9)
+        assert f1[2] == pytest.approx(0.01)  # finger 1 on its face
+        assert not np.isclose(f1[0], 0.1) and not np.isclose(f2[0], 0.1)  # never on the rim
 
 
 def test_trial_seed_depends_on_seed_and_index_only():

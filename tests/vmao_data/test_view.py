@@ -166,6 +166,19 @@ def test_view_dataset_episode_replays_and_writes_a_valid_rrd(tiny, catalog_asset
         np.testing.assert_allclose(_seconds(_table(rrd, entity, recording)), [0.0, t1], atol=1e-6, err_msg=entity)
 
 
+def test_view_replays_a_perturbed_episode_exactly(catalog_assets, tmp_path):
+    """Trial 3 perturbs a seed demo (pliers_b has 3 demo tuples): one finger of each pair on a
+    canonical point, the other at a 1 um-rounded offset from it; both come back exactly from the
+    stored float32 points, so the replay ends where the explorer's episode ended, bit for bit."""
+    path = tmp_path / "ds"
+    explore(ExploreConfig(dataset=str(path), asset="pliers_b", assets_dir=catalog_assets, successes=50, max_trials=4,
+                          batch_size=4, scan_points=256, scan_width=160, scan_height=120))
+    out = view(ViewConfig(dataset=str(path), episode=3, assets_dir=catalog_assets, save=tmp_path / "p.rrd", hz=5,
+                          video_fps=0, cameras=False))
+    assert out.contacts_snapped == 4 and out.cause_matches is True
+    assert out.replayed["final_pose_deviation_m"] == 0.0
+
+
 def test_view_version1_dataset_episode(tiny, catalog_assets, tmp_path):
     """A version-1 dataset (one scan, of the initial state; contacts there): read as G = 1, the replay is the
     episode, the stored scan is reproduced and the replay's scan before group 1 is logged as the viewer's own."""

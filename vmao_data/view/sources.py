@@ -10,10 +10,13 @@ the stored ones that were taken (``scan_xyz[:scans_taken]``, ``scan_rgb``, ``sca
 one); the episode config is the dataset's ``extra["episode"]`` with ``seed = record.seed`` (as
 the explorer ran it). Contacts: arm a's stored world points (at scan ``contact_scan[a]``) go back
 into their part's frame through the part's stored pose at that scan, then are snapped back onto
-the exact values the explorer executed (the stored float32 world points are ~1e-8 m off them): an
-arm's pair onto a seed demo pair of its part when both fingers lie within ``SNAP_TOLERANCE`` of it
-(the explorer executes the demos themselves), else each finger onto the nearest canonical cloud
-point within ``SNAP_TOLERANCE`` (a perturbation only ever picks canonical points). That makes
+the exact values the explorer executed (the stored float32 world points are ~1e-8 m off them): in
+the first trials (the explorer executes the seed demos themselves, :func:`vmao_data.trial.demo_pool`)
+an arm's pair onto the trial's seed demo pair of its part when both fingers lie within
+``SNAP_TOLERANCE`` of it; else finger 1 onto the nearest canonical cloud point within
+``SNAP_TOLERANCE`` (a perturbation moves finger 1 to a canonical point), and finger 2 onto
+finger 1 plus their offset rounded to 1 um (it follows finger 1 so,
+:func:`vmao_data.trial.follower_offset`; the stored points give that offset back exactly). That makes
 the replay bit-exact; a point that matches neither is used as converted, and a note says so.
 
 Evaluation run (``--evaluation DIR --run I [--cell CELL]``): the run file the evaluator
@@ -355,8 +358,10 @@ def _snap(points: np.ndarray, part: int, cloud: dict) -> tuple[np.ndarray, bool]
 
 def replay_contacts(ep: Episode, scene, cloud: dict) -> tuple[list, int]:
     """Contact tuples (part frame) in arm order, and how many finger points were snapped back onto
-    the exact values they were made from (a seed demo pair, else a canonical cloud point)."""
+    the exact values they were made from (a seed demo pair, else a canonical cloud point and the
+    finger that followed it; a pair counts 2 or 0)."""
     from vmao_data.control import ContactTuple
+    from vmao_data.trial import demo_pool, follower_offset
 
     names = list(scene.part_names)
     out, snapped = [], 0
@@ -372,23 +377,25 @@ def replay_contacts(ep: Episode, scene, cloud: dict) -> tuple[list, int]:
                 raise ViewError(f"{ep.info['file']}: contacts[{i}]: unknown part {part!r} (parts: {', '.join(names)})")
             out.append(ContactTuple(k, f1, f2))
     else:
-        # Seed demos as the explorer reads them (asset.json floats), per part.
-        demos = {k: [(np.array(d["finger1"]), np.array(d["finger2"])) for d in scene.asset.get("seed_demos", [])
-                     if d["part"] == n] for k, n in enumerate(names)}
+        # The explorer's first trials execute the seed demos, as it reads them (asset.json floats);
+        # a later trial's perturbation may land within SNAP_TOLERANCE of a demo without being it.
+        pool = demo_pool(scene.asset) if scene.asset.get("seed_demos") else []
+        trial = ep.info.get("episode_id")
+        demos = pool[trial] if isinstance(trial, int) and trial < len(pool) else None
         for arm, part in enumerate(ep.contact_part):
             part = int(part)
             T = ep.scans[int(ep.contact_scan[arm])].part_poses[part] if ep.scans else ep.initial_poses[part]
             local = [T[:3, :3].T @ (f - T[:3, 3]) for f in ep.contacts_world[arm]]
-            demo = next((pair for pair in demos.get(part, []) if all(
-                np.linalg.norm(q - x) <= SNAP_TOLERANCE for q, x in zip(pair, local))), None)
+            demo = demos[part] if demos is not None and all(
+                np.linalg.norm(q - x) <= SNAP_TOLERANCE for q, x in zip(demos[part], local)) else None
             if demo is not None:
                 pts, snapped = [demo[0].astype(np.float64), demo[1].astype(np.float64)], snapped + 2
             else:
-                pts = []
-                for x in local:
-                    x, ok = _snap(x, part, cloud)
-                    snapped += ok
-                    pts.append(x)
+                f1, ok = _snap(local[0], part, cloud)
+                if ok:  # finger 2 followed finger 1 (trial.perturb_contacts)
+                    pts, snapped = [f1, f1 + follower_offset(local[1] - f1)], snapped + 2
+                else:
+                    pts = [f1, local[1]]
             out.append(ContactTuple(part, pts[0], pts[1]))
         n = 2 * len(out)
         if snapped < n:
