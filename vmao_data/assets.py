@@ -27,7 +27,6 @@ import concurrent.futures
 import dataclasses
 import hashlib
 import json
-import multiprocessing
 import shutil
 import tempfile
 import time
@@ -45,6 +44,7 @@ from vmao_data.errors import AssetError
 from vmao_data.manifest import dumps_canonical, sha256_file, sha256_tree, write_json
 from vmao_data.meshes import DecompositionParams
 from vmao_data.partnet import read_partnet_folder
+from vmao_data.workers import process_pool
 
 CONVERTER_VERSION = "9"
 NOT_HASHED = ("manifest.json", "check.json")
@@ -180,9 +180,7 @@ def build_batch(cfg: AssetsConfig, on_done: Callable[[AssetRecord], None] | None
         for name, folder in todo:
             finish(_build_guarded(name, folder, out, cfg))
     else:
-        # spawn: CoACD, MuJoCo and OpenMP runtimes are not fork-safe once loaded.
-        with concurrent.futures.ProcessPoolExecutor(min(cfg.workers, len(todo)),
-                                                    mp_context=multiprocessing.get_context("spawn")) as ex:
+        with process_pool(min(cfg.workers, len(todo))) as ex:  # spawn: see vmao_data.workers
             futures = {ex.submit(_build_guarded, name, folder, out, cfg): name for name, folder in todo}
             for fut in concurrent.futures.as_completed(futures):
                 try:

@@ -617,10 +617,9 @@ def evaluate(cfg: EvaluateConfig, on_run: Callable[[int, int], None] | None = No
     cell_dir.mkdir(parents=True, exist_ok=True)
     (Path(cfg.out) / "cells").mkdir(parents=True, exist_ok=True)
     if cfg.workers > 1:
-        import concurrent.futures
-        import multiprocessing
+        from vmao_data.workers import process_pool
 
-        with concurrent.futures.ProcessPoolExecutor(cfg.workers, mp_context=multiprocessing.get_context("spawn")) as ex:
+        with process_pool(cfg.workers) as ex:
             rows = []
             for row in ex.map(_run, [cfg] * cfg.runs, range(cfg.runs), [cell_dir] * cfg.runs):
                 rows.append(row)

@@ -86,11 +86,10 @@ class LocalPool(Backend):
     """``workers`` spawned processes, alive for the whole exploration."""
 
     def __init__(self, trial: TrialConfig, workers: int):
-        import multiprocessing
+        from vmao_data.workers import process_pool
 
         self.trial, self.workers = trial, workers
-        self.ex = concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
-                                                         initializer=_init_worker)
+        self.ex = process_pool(workers, initializer=_init_worker)
 
     def submit(self, i, pool, key):
         return self.ex.submit(_worker_trial, self.trial, i, pool)
