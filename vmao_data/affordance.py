@@ -304,16 +304,21 @@ def seed_pairs(category: str, mesh: trimesh.Trimesh, points: np.ndarray, normals
 DEMO_WIDTH_MARGIN = 0.25  # relative widening of the seed demos' width range for sampled tuples
 
 
-def grasp_width_of(asset: dict) -> tuple[float, float]:
+def grasp_width_of(asset: dict, part: str | None = None) -> tuple[float, float]:
     """(min, max) finger separation (m) a sampled contact tuple must keep to be graspable, from the
     asset's ``asset.json``: ``affordance.grasp_width`` where the category's rule records one; else the
-    range of its seed demos' widths widened by ``DEMO_WIDTH_MARGIN`` either way, inside the legacy
-    range. (The legacy range alone, 0.5-4 cm, admits two points side by side on one face of a
-    plier handle, 1 cm apart, which a pinch across the 2.3 cm handle never touches.)"""
+    range of the seed demos' widths (``part``'s own demos where named and it has some) widened by
+    ``DEMO_WIDTH_MARGIN`` either way, inside the legacy range. (The legacy range alone, 0.5-4 cm,
+    admits two points side by side on one face of a plier handle, 1 cm apart, which a pinch across
+    the 2.3 cm handle never touches; and one range for all parts lets a laptop's 1 cm lid be pinched
+    2 cm across its rounded rim, because its 1.7 cm base is pinched so.)"""
     w = asset.get("affordance", {}).get("grasp_width")
     if w is not None:
         return float(w[0]), float(w[1])
-    widths = [float(np.linalg.norm(np.subtract(d["finger2"], d["finger1"]))) for d in asset.get("seed_demos", [])]
+    demos = asset.get("seed_demos", [])
+    if part is not None and any(d["part"] == part for d in demos):
+        demos = [d for d in demos if d["part"] == part]
+    widths = [float(np.linalg.norm(np.subtract(d["finger2"], d["finger1"]))) for d in demos]
     if not widths:
         return LEGACY_GRASP.min, LEGACY_GRASP.max
     return (max(LEGACY_GRASP.min, min(widths) * (1 - DEMO_WIDTH_MARGIN)),

@@ -221,7 +221,7 @@ class _GroupSampler:
         self.estimator = ICPEstimator() if self.estimated else OracleEstimator()
         self.geometry = ObjectGeometry(scene)
         self.cloud = CanonicalCloud.load(scene.asset)  # the mask's posed models; the estimates' ADD
-        self.width = grasp_width_of(scene.asset)
+        self.width = [grasp_width_of(scene.asset, name) for name in scene.part_names]  # per part
         self._part_trees: dict[int, tuple] = {}  # part -> (cKDTree of its canonical points, their normals)
         self.demo_closing = demo_closing_axes(scene)
         self.room = None  # control.HandRoom, made on first use (a fresh MjData at the initial state)
@@ -295,11 +295,13 @@ class _GroupSampler:
         return obs.scan
 
     def draws(self, scan, parts: list[int], k: int, stream: int, on_table: bool
-              ) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+              ) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """Per part: ``k`` tuples inside its affordance region of ``scan`` (the labels of the latest
         observation drawn on: the renderer's with the oracle, the posed models' when estimated),
-        each a pair of points the gripper can close on (the seed demos' width range; while the parts
-        lie on the table, the closing axis of :func:`on_table_rise`): (indices [k, 2], points [k, 2, 3])."""
+        each a pair of points the gripper can close on (the width range of the part's own seed
+        demos; while the parts lie on the table, the closing axis of :func:`on_table_rise`):
+        (indices [k, 2], points [k, 2, 3],
+        the antipodal rule's normals at them [k, 2, 3], world)."""
         import torch
 
         from vmao_model.data import rgb_to_float
@@ -319,9 +321,9 @@ class _GroupSampler:
                 msg = (f"seed {self.seed}: part {self.scene.part_names[i]!r} has no affordance points "
                        f"in scan {len(self.scans) - 1}")
                 raise PerceptionFailed(msg) if self.estimated else VmaoError(msg)
-            idx, pts = sample_contact_tuples(self.model, xyz, rgb, mask, k, generator=gen, width=self.width,
+            idx, pts = sample_contact_tuples(self.model, xyz, rgb, mask, k, generator=gen, width=self.width[i],
                                              max_rise=self.max_rise if on_table else None, normals=normals)
-            out[i] = (idx.numpy(), pts.numpy())
+            out[i] = (idx.numpy(), pts.numpy(), normals.numpy()[idx.numpy()])
         return out
 
     def contact(self, part: int, draw: tuple[np.ndarray, np.ndarray], a: int):
@@ -331,9 +333,9 @@ class _GroupSampler:
         from vmao_data.control import ContactTuple
 
         T = self.observed[-1].poses[part]
-        idx, pts = draw
+        idx, pts, normals = draw
         f1, f2 = (T[:3, :3].T @ (pts[a, k].astype(np.float64) - T[:3, 3]) for k in (0, 1))
-        f1, f2 = self.antipodal(part, f1, f2)
+        f1, f2 = self.antipodal(part, f1, f2, *(T[:3, :3].T @ normals[a, k].astype(np.float64) for k in (0, 1)))
         i1, i2 = int(idx[a, 0]), int(idx[a, 1])
         axis = self.demo_closing.get(part)
         if axis is not None and float(((f2 - f1) * axis).sum()) < 0.0:  # the fingers of a parallel gripper
@@ -365,13 +367,18 @@ class _GroupSampler:
 
         return sorted(itertools.product(*[range(len(c)) for c in candidates]), key=key)  # stable
 
-    def antipodal(self, part: int, f1: np.ndarray, f2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def antipodal(self, part: int, f1: np.ndarray, f2: np.ndarray, n1: np.ndarray | None = None,
+                  n2: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The pair (part frame, [3] each) turned to close along its faces' normals: about its
-        midpoint, along the mean of finger 2's outward normal and the reverse of finger 1's (the
-        part model's, at the nearest canonical points), as far apart along that axis as the points
-        were. Scan points are ~1 cm apart on a 2048-point scan, so a sampled pair on the two sides
-        of a handle is rarely straight across it; a gripper closing along the tilted line yaws, one
-        pad lands off the handle and the hands come closer to each other."""
+        midpoint, along the mean of finger 2's outward normal and the reverse of finger 1's, as far
+        apart along that axis as the points were. The normals: ``n1``, ``n2`` (part frame) where
+        given — the draws pass those the antipodal rule judged the pair by (the sampled scan
+        points'); else the part model's at the nearest canonical points. Near a laptop lid's rim
+        (6 mm between canonical points) the pair's points, moved into the part frame by an estimate,
+        can find a rim point's normal there, and the turn then tilts a pair the rule found straight.
+        Why turn at all: scan points are ~1 cm apart on a 2048-point scan, so a sampled pair on the
+        two sides of a handle is rarely straight across it; a gripper closing along the tilted line
+        yaws, one pad lands off the handle and the hands come closer to each other."""
         from scipy.spatial import cKDTree
 
         if part not in self._part_trees:
@@ -379,7 +386,8 @@ class _GroupSampler:
             self._part_trees[part] = (cKDTree(self.cloud.xyz[mine].astype(np.float64)),
                                       self.cloud.normal[mine].astype(np.float64))
         tree, normals = self._part_trees[part]
-        n1, n2 = normals[tree.query(np.stack([f1, f2]))[1]]
+        if n1 is None or n2 is None:
+            n1, n2 = normals[tree.query(np.stack([f1, f2]))[1]]
         axis = n2 - n1
         length = float(np.sqrt((axis * axis).sum()))
         if length < 1e-6:  # normals the same way: not a pinch across faces; keep the pair as drawn

@@ -100,8 +100,9 @@ def perturb_contacts(rng: np.random.Generator, tuple_: PartTuple, cloud: dict, r
 
 
 def follower_offset(offset: np.ndarray) -> np.ndarray:
-    """The offset [3] (part frame, m) at which finger 2 follows finger 1: the pair's, rounded to 1 um, so that a replay recovers it exactly from the float32 points a
-    dataset stores (:func:`vmao_data.view.sources.replay_contacts`)."""
+    """The offset [3] (part frame, m) at which finger 2 follows finger 1: the pair's, rounded to
+    1 um, so that a replay recovers it exactly from the float32 points a dataset stores
+    (:func:`vmao_data.view.sources.replay_contacts`)."""
     return np.round(offset, 6)
 
 

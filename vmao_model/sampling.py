@@ -10,7 +10,9 @@ framework will iteratively sample contact point distributions ... multiple times
   the most probable pair of *different* points whose distance the gripper can close on (among
   the ``WIDTH_CANDIDATES`` most probable points of each finger). A map whose two fingers peak
   on the same point (an undertrained model's usual output) otherwise gives a zero-width grasp
-  that no planner can realise.
+  that no planner can realise. With ``width``, rows are also kept ``DRAW_SEPARATION`` apart
+  (:func:`distinct_draws`): a code whose best pair an earlier code took takes its next best.
+  Top-1's K rows are picked so from its ``DRAW_POOL`` x K best pairs.
 - :class:`~vmao_model.cvae.Top1Baseline`: one deterministic map. Returning K copies of its
   argmax would give a planner nothing to retry with, so it returns the K best *distinct*
   pairs ``(i, j)``, ``i != j``, ranked by ``log p1(i) + log p2(j)`` (independent fingers). Row 0
@@ -31,6 +33,11 @@ WIDTH_CANDIDATES = 64  # most probable points per finger among which a pair of f
 # (scan.model_normals), exact on their faces. Quickstart checkpoint, pliers_b, Sawyer, sequential,
 # estimated, 16 runs: 45 deg 3, 25 deg 10, 15 deg 10, 10 deg 8 successes.
 ANTIPODAL_COS = 0.906
+# m: how far apart (pair midpoints) the CVAE's K draws are kept. A collapsed posterior decodes every
+# code to one map, and K copies of its best pair give a planner that refused it nothing to retry with
+# (laptop_c, sequential, 50 runs: 15 ended no_path after 5 identical attempts).
+DRAW_SEPARATION = 0.01
+DRAW_POOL = 4  # x K: the best pairs per map among which distinct_draws looks for separated ones
 
 
 def _check(xyz: torch.Tensor, rgb: torch.Tensor, mask: torch.Tensor, k: int) -> None:
@@ -70,19 +77,23 @@ def best_distinct_pairs(logits: torch.Tensor, mask: torch.Tensor, k: int) -> tor
 
 def best_pairs_within(logits: torch.Tensor, xyz: torch.Tensor, width: tuple[float, float], k: int = 1,
                       candidates: int = WIDTH_CANDIDATES, max_rise: float | None = None,
-                      normals: torch.Tensor | None = None, min_facing: float = ANTIPODAL_COS) -> torch.Tensor:
+                      normals: torch.Tensor | None = None, min_facing: float = ANTIPODAL_COS,
+                      with_feasible: bool = False):
     """Per map, the ``k`` most probable pairs of distinct points at a distance within ``width``
     (m): ``logits [B, N, 2]`` (masked points at -inf), ``xyz [N, 3]`` -> ``[B, k, 2]``. Pairs are
-    sought among each finger's ``candidates`` most probable points; where fewer than ``k`` such
-    pairs exist there, the rest are the best pairs regardless of width (the planner then refuses
-    them, as it would have). ``max_rise``: a feasible pair's closing axis also rises at most this
+    sought among each finger's ``candidates`` most probable points, and among 4 times as many where
+    a map has none there (a lifted laptop lid's map: 4 of 16 later-group draws); where fewer than
+    ``k`` such pairs exist, the rest are the best pairs regardless of width (the planner then
+    refuses them, as it would have). ``max_rise``: a feasible pair's closing axis also rises at most this
     sine out of the horizontal plane (z up): a part that lies flat on the table and is pinched
     across, such as a plier half, cannot be pinched top to bottom, one finger under the table.
     ``normals [N, 3]`` (outward, unit): a feasible pair is also antipodal — each point's normal
     faces away from the other point by at least ``min_facing`` (cosine): two points on the same
-    face of a handle are the right distance apart, but a finger closing on them meets nothing."""
+    face of a handle are the right distance apart, but a finger closing on them meets nothing.
+    ``with_feasible``: also return which of the pairs ([B, k] bool) meet all of that."""
     lo, hi = width
     c = min(max(candidates, k + 1), logits.shape[1])
+    wider = min(4 * c, logits.shape[1])
     score = F.logsigmoid(logits.float())
     v1, i1 = score[..., 0].topk(c, dim=1)  # [B, c]
     v2, i2 = score[..., 1].topk(c, dim=1)
@@ -108,7 +119,12 @@ def best_pairs_within(logits: torch.Tensor, xyz: torch.Tensor, width: tuple[floa
     if not bool(torch.isfinite(top.values).all()):
         raise ValueError(f"best_pairs_within: fewer than {k} distinct finger pairs inside the affordance region")
     flat = top.indices
-    return torch.stack([i1.gather(1, flat // c), i2.gather(1, flat % c)], dim=-1)
+    feasible = ok.flatten(1).gather(1, flat)
+    if wider > c and not bool(feasible[:, 0].all()):  # a map with no feasible pair among its best points:
+        return best_pairs_within(logits, xyz, width, k, wider, max_rise, normals, min_facing,  # look further
+                                 with_feasible)
+    pairs = torch.stack([i1.gather(1, flat // c), i2.gather(1, flat % c)], dim=-1)
+    return (pairs, feasible) if with_feasible else pairs
 
 
 @torch.no_grad()
@@ -124,6 +140,7 @@ def sample_contact_tuples(
     max_rise: float | None = None,
     normals: torch.Tensor | None = None,
     min_facing: float = ANTIPODAL_COS,
+    separation: float = DRAW_SEPARATION,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """K contact tuples for one scene.
 
@@ -136,6 +153,7 @@ def sample_contact_tuples(
     None: the two fingers' argmax (CVAE), the k best distinct pairs (Top-1). ``max_rise`` (with
     ``width``): the closing axis's largest sine above the horizontal (:func:`best_pairs_within`).
     ``normals [N, 3]`` (with ``width``): outward surface normals; feasible pairs are antipodal.
+    With ``width``, the CVAE's rows are also set apart (:func:`distinct_draws`, ``separation`` m).
     """
     if not isinstance(model, (ContactCVAE, Top1Baseline)):
         raise TypeError(f"sample_contact_tuples: expected ContactCVAE or Top1Baseline, got {type(model).__name__}")
@@ -151,6 +169,8 @@ def sample_contact_tuples(
         mask_d = mask.to(device)
         nrm = None if normals is None else torch.as_tensor(normals).to(device, torch.float32)
         geometry = model.geometry(xyz_b)  # once per scene, for every code
+        m = int(mask.sum())
+        pool = max(1, min(DRAW_POOL * k, m * (m - 1)))  # pairs per map that distinct_draws picks from
         levels = model.encode(xyz_b, rgb_b, geometry)
         if isinstance(model, Top1Baseline):
             logits = model.decoder(levels, None, geometry.up)[0]
@@ -158,8 +178,9 @@ def sample_contact_tuples(
                 indices = best_distinct_pairs(logits, mask_d, k)
             else:
                 logits = logits.masked_fill(~mask_d.view(-1, 1), float("-inf"))
-                indices = best_pairs_within(logits[None], xyz_b[0], width, k, max_rise=max_rise, normals=nrm,
-                                            min_facing=min_facing)[0]
+                ranked, ok = best_pairs_within(logits[None], xyz_b[0], width, pool, max_rise=max_rise,
+                                               normals=nrm, min_facing=min_facing, with_feasible=True)  # [1, pool, 2]
+                indices = distinct_draws(ranked.expand(k, -1, -1), ok.expand(k, -1), xyz_b[0], separation)
         else:
             z = model.sample_z(k, generator)
             chunks = []
@@ -169,15 +190,39 @@ def sample_contact_tuples(
                 logits = model.decoder(levels_b, zc, geometry.expand(b).up)
                 logits = logits.masked_fill(~mask_d.view(1, -1, 1), float("-inf"))
                 if width is None:
-                    chunks.append(logits.argmax(dim=1))  # [b, 2]
+                    chunks.append(logits.argmax(dim=1)[:, None])  # [b, 1, 2]
                 else:
-                    chunks.append(best_pairs_within(logits, xyz_b[0], width, max_rise=max_rise, normals=nrm,
-                                                    min_facing=min_facing)[:, 0])
-            indices = torch.cat(chunks)
+                    chunks.append(best_pairs_within(logits, xyz_b[0], width, pool, max_rise=max_rise, normals=nrm,
+                                                    min_facing=min_facing, with_feasible=True))  # [b, pool, 2], [b, pool]
+            if width is None:
+                indices = torch.cat(chunks)[:, 0]
+            else:  # [k, pool, 2]: per code, its best pairs
+                ranked, ok = torch.cat([c[0] for c in chunks]), torch.cat([c[1] for c in chunks])
+                indices = distinct_draws(ranked, ok, xyz_b[0], separation)
     finally:
         model.train(was_training)
     indices = indices.to(xyz.device)
     return indices, xyz[indices]
+
+
+def distinct_draws(ranked: torch.Tensor, feasible: torch.Tensor, xyz: torch.Tensor, separation: float) -> torch.Tensor:
+    """One pair per code, kept apart: ``ranked [K, m, 2]`` (per code, its pairs best first; feasible
+    ones first, :func:`best_pairs_within`), ``feasible [K, m]`` (bool), ``xyz [N, 3]`` -> ``[K, 2]``.
+    Code k takes its best feasible pair whose midpoint lies at least ``separation`` (m) from the
+    midpoints of the pairs codes 0..k-1 took; its best pair when no feasible pair is that far. Code
+    0 keeps its best pair; codes whose maps differ keep theirs too, unless they land on an earlier
+    code's contacts."""
+    mids = (xyz[ranked[..., 0]] + xyz[ranked[..., 1]]) / 2  # [K, m, 3]
+    taken: list[torch.Tensor] = []
+    rows = []
+    for k in range(ranked.shape[0]):
+        j = 0
+        if taken:
+            far = feasible[k] & (torch.cdist(mids[k], torch.stack(taken)) >= separation).all(dim=1)  # [m]
+            j = int(far.nonzero()[0]) if bool(far.any()) else 0
+        rows.append(ranked[k, j])
+        taken.append(mids[k, j])
+    return torch.stack(rows)
 
 
 def argmax_spread(probs: torch.Tensor, xyz: torch.Tensor) -> float:

@@ -107,3 +107,18 @@ def test_handle_pieces_and_hinged_panels():
     assert affordance_mask("Box", pts, anchor, axis, semantic="box_body").all()  # not a panel: all of it
     assert affordance_mask("Box", pts, anchor, axis, semantic="rotation_lid", hinged=False).all()  # slides
     assert rule_for("NoSuchCategory") == rule_for("Chair")  # unknown: the whole part
+
+
+def test_grasp_width_is_each_parts_own_demos_range():
+    """A laptop: its base is pinched 17 mm across, its lid 10 mm; a lid pair 2 cm apart (across its
+    rounded rim) fits the base's range but not the lid's."""
+    from vmao_data.affordance import DEMO_WIDTH_MARGIN, grasp_width_of
+
+    demo = lambda part, w: {"part": part, "finger1": [0.0, w, 0.0], "finger2": [0.0, 0.0, 0.0]}  # noqa: E731
+    asset = {"seed_demos": [demo("base", 0.017), demo("base", 0.017), demo("lid", 0.010)]}
+    lo, hi = grasp_width_of(asset, "lid")
+    assert (lo, hi) == pytest.approx((0.010 * (1 - DEMO_WIDTH_MARGIN), 0.010 * (1 + DEMO_WIDTH_MARGIN)))
+    m = DEMO_WIDTH_MARGIN
+    assert grasp_width_of(asset, "base") == pytest.approx((0.017 * (1 - m), 0.017 * (1 + m)))
+    assert grasp_width_of(asset) == pytest.approx((0.010 * (1 - m), 0.017 * (1 + m)))  # all parts' demos
+    assert not lo <= 0.02 <= hi and grasp_width_of(asset, "no such part") == grasp_width_of(asset)

@@ -306,6 +306,16 @@ def _pliers_sampler(assets, checkpoint):
     return scene, sampler
 
 
+def _draw(sampler, indices, world) -> tuple:
+    """A draw as ``_GroupSampler.draws`` makes one: indices [k, 2], points [k, 2, 3] and the antipodal
+    rule's normals there (the posed part models')."""
+    from vmao_data.scan import model_normals
+
+    world = np.asarray(world, np.float32)
+    normals = model_normals(world.reshape(-1, 3), sampler.observed[-1].poses, sampler.cloud).reshape(world.shape)
+    return np.asarray(indices), world, normals
+
+
 def test_a_drawn_pair_is_turned_to_close_along_its_faces_normals(catalog_assets, checkpoint):
     """A seed demo's pinch straight across a pliers_b handle, its fingers moved 4 mm along the handle
     either way (a pair of scan points on the two sides, 20 degrees off straight): the contact tuple
@@ -322,7 +332,7 @@ def test_a_drawn_pair_is_turned_to_close_along_its_faces_normals(catalog_assets,
         along /= np.linalg.norm(along)
         f1, f2 = d1 + 0.004 * along, d2 - 0.004 * along
         world = np.array([[T[:3, :3] @ f + T[:3, 3] for f in (f1, f2)]], np.float32)
-        c = sampler.contact(1, (np.array([[5, 6]]), world), 0)
+        c = sampler.contact(1, _draw(sampler, [[5, 6]], world), 0)
     finally:
         sampler.close()
     got = (c.finger2 - c.finger1) / np.linalg.norm(c.finger2 - c.finger1)
@@ -330,6 +340,11 @@ def test_a_drawn_pair_is_turned_to_close_along_its_faces_normals(catalog_assets,
     np.testing.assert_allclose((c.finger1 + c.finger2) / 2, (d1 + d2) / 2, atol=1e-5)
     np.testing.assert_allclose(np.linalg.norm(c.finger2 - c.finger1), (f2 - f1) @ got, atol=1e-5)
     assert (c.index1, c.index2) == (5, 6)
+    # normals given (the draws': those the antipodal rule judged the pair by) are the ones it closes along
+    n = np.array([1.0, 0.0, 0.0])
+    g1, g2 = sampler.antipodal(1, f1, f2, -n, n)
+    np.testing.assert_allclose(np.cross(g2 - g1, n), 0.0, atol=1e-12)
+    np.testing.assert_allclose((g1 + g2) / 2, (f1 + f2) / 2, atol=1e-12)
 
 
 def test_sampled_pairs_close_like_the_demos_and_combinations_leave_the_hands_room(catalog_assets, checkpoint):
@@ -348,15 +363,15 @@ def test_sampled_pairs_close_like_the_demos_and_combinations_leave_the_hands_roo
         T = sampler.observed[-1].poses
         demo = next(d for d in scene.asset["seed_demos"] if d["part"] == scene.part_names[0])
         world = [T[0][:3, :3] @ np.asarray(demo[k]) + T[0][:3, 3] for k in ("finger2", "finger1")]  # reversed
-        c = sampler.contact(0, (np.array([[7, 9]]), np.array([world], np.float32)), 0)
+        c = sampler.contact(0, _draw(sampler, [[7, 9]], [world]), 0)
         np.testing.assert_allclose(c.finger1, demo["finger1"], atol=1e-6)
         np.testing.assert_allclose(c.finger2, demo["finger2"], atol=1e-6)
         assert (c.index1, c.index2) == (9, 7)
 
-        first = sampler.contact(0, (np.array([[0, 1]]), np.array([world], np.float32)), 0)
+        first = sampler.contact(0, _draw(sampler, [[0, 1]], [world]), 0)
         f1, f2 = first.world(T[0])
         beside, away = (f1 + [0.0, 0.0, 0.0], f2), (f1 + [0.1, 0.1, 0.0], f2 + [0.1, 0.1, 0.0])
-        second = [sampler.contact(1, (np.array([[2, 3]]), np.array([g], np.float32)), 0) for g in (beside, away)]
+        second = [sampler.contact(1, _draw(sampler, [[2, 3]], [g]), 0) for g in (beside, away)]
         room = HandRoom(scene)
         assert room.spread([first.world(T[0]), second[0].world(T[1])])[0] < 0.01  # overlapping hands
         order = _attempt_order(sampler, [[first], second], first_group={0})

@@ -204,3 +204,33 @@ def test_argmax_spread_is_zero_for_one_mode_and_the_mode_distance_for_two():
     assert argmax_spread(torch.stack([one, one, other]), xyz) == pytest.approx(0.04 * 4 / 6)
     with pytest.raises(ValueError, match="K >= 2"):
         argmax_spread(one[None], xyz)
+
+
+def test_best_pairs_within_looks_further_when_a_map_has_no_feasible_pair_among_its_best_points():
+    """100 points 1 mm apart on a line, the most probable first: no two of the 8 (or 32) best are
+    5-6 cm apart, so the search widens until it finds a pair that is."""
+    from vmao_model.sampling import best_pairs_within
+
+    xyz = torch.zeros(100, 3)
+    xyz[:, 0] = torch.arange(100) * 0.001
+    logits = (-0.1 * torch.arange(100.0)).view(1, 100, 1).expand(1, 100, 2).contiguous()
+    pairs, ok = best_pairs_within(logits, xyz, (0.05, 0.06), k=2, candidates=8, with_feasible=True)
+    d = (xyz[pairs[0, :, 0]] - xyz[pairs[0, :, 1]]).norm(dim=-1)
+    assert ok.all() and ((d >= 0.05 - 1e-6) & (d <= 0.06 + 1e-6)).all(), d
+    assert sorted(pairs[0].tolist()) == [[0, 50], [50, 0]]  # the most probable such pairs
+
+
+def test_distinct_draws_keep_the_codes_pairs_apart_and_feasible():
+    """Three codes that decode to one map (a collapsed posterior) get three pairs at least 1 cm apart,
+    each the best such feasible pair; a code with none takes its best pair."""
+    from vmao_model.sampling import distinct_draws
+
+    xyz = torch.zeros(8, 3)
+    xyz[:, 0] = torch.tensor([0.0, 0.002, 0.005, 0.007, 0.02, 0.022, 0.04, 0.042])
+    ranked = torch.tensor([[0, 1], [2, 3], [4, 5], [6, 7]]).expand(3, -1, -1)  # midpoints 1, 6, 21, 41 mm
+    feasible = torch.ones(3, 4, dtype=torch.bool)
+    assert distinct_draws(ranked, feasible, xyz, 0.01).tolist() == [[0, 1], [4, 5], [6, 7]]
+    feasible[1, 2] = False  # code 1 may not take pair 2: it takes pair 3, code 2 then pair 2
+    assert distinct_draws(ranked, feasible, xyz, 0.01).tolist() == [[0, 1], [6, 7], [4, 5]]
+    feasible[2, 2] = False  # nothing feasible left 1 cm from the others for code 2: its best pair
+    assert distinct_draws(ranked, feasible, xyz, 0.01).tolist() == [[0, 1], [6, 7], [0, 1]]
