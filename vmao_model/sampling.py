@@ -37,6 +37,7 @@ ANTIPODAL_COS = 0.906
 # code to one map, and K copies of its best pair give a planner that refused it nothing to retry with
 # (laptop_c, sequential, 50 runs: 15 ended no_path after 5 identical attempts).
 DRAW_SEPARATION = 0.01
+MAX_PAIR_OFFSET = 0.015  # m: a pair's points may lie this far apart across its closing axis (~ a scan spacing)
 DRAW_POOL = 4  # x K: the best pairs per map among which distinct_draws looks for separated ones
 
 
@@ -78,35 +79,49 @@ def best_distinct_pairs(logits: torch.Tensor, mask: torch.Tensor, k: int) -> tor
 def best_pairs_within(logits: torch.Tensor, xyz: torch.Tensor, width: tuple[float, float], k: int = 1,
                       candidates: int = WIDTH_CANDIDATES, max_rise: float | None = None,
                       normals: torch.Tensor | None = None, min_facing: float = ANTIPODAL_COS,
-                      with_feasible: bool = False):
-    """Per map, the ``k`` most probable pairs of distinct points at a distance within ``width``
-    (m): ``logits [B, N, 2]`` (masked points at -inf), ``xyz [N, 3]`` -> ``[B, k, 2]``. Pairs are
-    sought among each finger's ``candidates`` most probable points, and among 4 times as many where
-    a map has none there (a lifted laptop lid's map: 4 of 16 later-group draws); where fewer than
-    ``k`` such pairs exist, the rest are the best pairs regardless of width (the planner then
-    refuses them, as it would have). ``max_rise``: a feasible pair's closing axis also rises at most this
-    sine out of the horizontal plane (z up): a part that lies flat on the table and is pinched
-    across, such as a plier half, cannot be pinched top to bottom, one finger under the table.
-    ``normals [N, 3]`` (outward, unit): a feasible pair is also antipodal — each point's normal
-    faces away from the other point by at least ``min_facing`` (cosine): two points on the same
-    face of a handle are the right distance apart, but a finger closing on them meets nothing.
-    ``with_feasible``: also return which of the pairs ([B, k] bool) meet all of that."""
+                      with_feasible: bool = False, max_offset: float = MAX_PAIR_OFFSET, widen: bool = True):
+    """Per map, the ``k`` most probable pairs of distinct points a gripper can close on:
+    ``logits [B, N, 2]`` (masked points at -inf), ``xyz [N, 3]`` -> ``[B, k, 2]``. Pairs are sought
+    among each finger's ``candidates`` most probable points, and once among 4 times as many where a
+    map has none there; where fewer than ``k`` such pairs exist, the rest are the best pairs
+    regardless (the planner then refuses them, as it would have). ``with_feasible``: also return
+    which of the pairs ([B, k] bool) are feasible.
+
+    Without ``normals``, the closing axis is the line through the two points: feasible when their
+    distance lies within ``width`` (m) and, with ``max_rise``, the axis rises at most that sine out
+    of the horizontal (z up): a part lying flat on the table, such as a plier half, cannot be
+    pinched top to bottom, one finger under the table.
+
+    With ``normals [N, 3]`` (outward, unit) the pair is antipodal and closes along its faces'
+    normals, as the evaluation turns it (the axis ``n1 - n2``, normalised): each normal within
+    ``min_facing`` (cosine) of it, the points' separation along it within ``width``, their offset
+    across it at most ``max_offset`` (m; the turn moves the fingers by half of it each), and
+    ``max_rise`` on that axis. A 10 mm laptop lid holds no two points of a 2048-point scan 13 mm
+    apart or closer (laptop_c, a hanging lid: 251 points in its region, no pair): pinches across it
+    are only found along the normals."""
     lo, hi = width
     c = min(max(candidates, k + 1), logits.shape[1])
-    wider = min(4 * c, logits.shape[1])
+    wider = min(4 * c, logits.shape[1]) if widen else c
     score = F.logsigmoid(logits.float())
     v1, i1 = score[..., 0].topk(c, dim=1)  # [B, c]
     v2, i2 = score[..., 1].topk(c, dim=1)
     diff = xyz[i1].unsqueeze(2) - xyz[i2].unsqueeze(1)  # [B, c, c, 3]
-    dist = diff.norm(dim=-1)  # [B, c, c]
     distinct = i1.unsqueeze(2) != i2.unsqueeze(1)
-    ok = distinct & (dist >= lo) & (dist <= hi)
-    if max_rise is not None:
-        ok &= diff[..., 2].abs() <= max_rise * dist
-    if normals is not None:  # diff = p1 - p2: n1 along +diff, n2 along -diff
+    if normals is None:  # the closing axis: the line through the points
+        dist = diff.norm(dim=-1)  # [B, c, c]
+        ok = distinct & (dist >= lo) & (dist <= hi)
+        if max_rise is not None:
+            ok &= diff[..., 2].abs() <= max_rise * dist
+    else:  # the closing axis: along the faces' normals, as the pair is turned to close (module docstring)
         n1, n2 = normals[i1].unsqueeze(2), normals[i2].unsqueeze(1)  # [B, c, 1, 3], [B, 1, c, 3]
-        scale = dist.clamp_min(1e-9)
-        ok &= ((n1 * diff).sum(-1) >= min_facing * scale) & (-(n2 * diff).sum(-1) >= min_facing * scale)
+        axis = n1 - n2  # finger 1's face looks along +axis, away from finger 2
+        axis = axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+        along = (diff * axis).sum(-1)  # [B, c, c]: the width the gripper closes to
+        side = (diff - along.unsqueeze(-1) * axis).norm(dim=-1)  # how far the turn moves the fingers, together
+        ok = (distinct & (along >= lo) & (along <= hi) & (side <= max_offset)
+              & ((n1 * axis).sum(-1) >= min_facing) & (-(n2 * axis).sum(-1) >= min_facing))
+        if max_rise is not None:
+            ok &= axis[..., 2].abs() <= max_rise
     total = v1.unsqueeze(2) + v2.unsqueeze(1)
     # Feasible pairs first, then the others, each group by probability: feasible scores shifted to
     # >= 0, the others to <= -1 (exact whatever the logits' range); a point with itself or a masked
@@ -122,7 +137,7 @@ def best_pairs_within(logits: torch.Tensor, xyz: torch.Tensor, width: tuple[floa
     feasible = ok.flatten(1).gather(1, flat)
     if wider > c and not bool(feasible[:, 0].all()):  # a map with no feasible pair among its best points:
         return best_pairs_within(logits, xyz, width, k, wider, max_rise, normals, min_facing,  # look further
-                                 with_feasible)
+                                 with_feasible, max_offset, widen=False)
     pairs = torch.stack([i1.gather(1, flat // c), i2.gather(1, flat % c)], dim=-1)
     return (pairs, feasible) if with_feasible else pairs
 

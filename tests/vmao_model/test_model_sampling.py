@@ -176,20 +176,32 @@ def test_best_pairs_within_with_normals_keeps_antipodal_pairs_only():
     assert best_pairs_within(swapped, xyz, width, k=1, normals=normals)[0].tolist() == [[3, 2]]
 
 
-def test_a_diagonal_pair_across_a_handle_is_not_antipodal():
-    """Two points on opposite sides of a 1.4 cm handle, but 1.3 cm apart along it too (the closing
-    axis 43 degrees off the side normals, how the quickstart's first grasps missed): refused at
-    ANTIPODAL_COS (25 degrees); the straight pair behind it is taken."""
-    from vmao_model.sampling import ANTIPODAL_COS, best_pairs_within
+def test_a_pair_closes_along_its_normals_within_the_offset_and_facing_limits():
+    """Two points on opposite sides of a 1.4 cm handle, 1.3 cm apart along it too: feasible — the
+    evaluation turns it to close along the side normals, 1.4 cm wide — but not 2 cm apart along it
+    or more (beyond MAX_PAIR_OFFSET), nor with normals 30 degrees off their closing axis (ANTIPODAL_COS: 25)."""
+    from vmao_model.sampling import ANTIPODAL_COS, MAX_PAIR_OFFSET, best_pairs_within
 
-    assert abs(ANTIPODAL_COS - math.cos(math.radians(25))) < 1e-3
+    assert abs(ANTIPODAL_COS - math.cos(math.radians(25))) < 1e-3 and MAX_PAIR_OFFSET == 0.015
     xyz = torch.tensor([[-0.007, 0.0, 0.0], [0.007, 0.013, 0.0], [-0.007, 0.03, 0.0], [0.007, 0.03, 0.0]])
     normals = torch.tensor([[-1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
     logits = torch.tensor([[[4.0, 0.0], [0.0, 4.0], [1.0, 0.0], [0.0, 1.0]]])
     width = (0.01, 0.025)
-    # finger 1 at -x, finger 2 at +x: diff = p1 - p2 points along -x, finger 1's normal
-    assert best_pairs_within(logits, xyz, width, k=1, normals=normals, min_facing=0.7071)[0].tolist() == [[0, 1]]
-    assert best_pairs_within(logits, xyz, width, k=1, normals=normals)[0].tolist() == [[2, 3]]
+    assert best_pairs_within(logits, xyz, width, k=1, normals=normals)[0].tolist() == [[0, 1]]
+    far = xyz.clone()
+    far[1, 1] = 0.05  # 5 cm along the handle from point 0, 2 cm from point 2: the straight pair is taken
+    assert best_pairs_within(logits, far, width, k=1, normals=normals)[0].tolist() == [[2, 3]]
+    tilted = normals.clone()
+    tilted[0] = torch.tensor([-math.cos(math.radians(60)), -math.sin(math.radians(60)), 0.0])  # 60 deg off
+    tilted[1] = torch.tensor([math.cos(math.radians(0)), 0.0, 0.0])  # the axis: 30 deg off each
+    assert best_pairs_within(logits, xyz, width, k=1, normals=tilted)[0].tolist() == [[2, 3]]
+    # a 1 cm plate whose two faces' points lie 1 cm apart sideways (a 2048-point scan's spacing): 1.4 cm
+    # between them, beyond a lid's width range, yet 1 cm along the normals — a pinch straight across
+    plate = torch.tensor([[0.0, 0.0, 0.01], [0.01, 0.0, 0.0]])
+    up = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]])
+    pairs, ok = best_pairs_within(torch.tensor([[[1.0, 0.0], [0.0, 1.0]]]), plate, (0.008, 0.012), k=1,
+                                  normals=up, with_feasible=True)
+    assert pairs[0].tolist() == [[0, 1]] and bool(ok[0, 0])
 
 
 def test_argmax_spread_is_zero_for_one_mode_and_the_mode_distance_for_two():
@@ -207,14 +219,14 @@ def test_argmax_spread_is_zero_for_one_mode_and_the_mode_distance_for_two():
 
 
 def test_best_pairs_within_looks_further_when_a_map_has_no_feasible_pair_among_its_best_points():
-    """100 points 1 mm apart on a line, the most probable first: no two of the 8 (or 32) best are
-    5-6 cm apart, so the search widens until it finds a pair that is."""
+    """100 points 1 mm apart on a line, the most probable first: no two of the 16 best are 5-6 cm
+    apart, so the search widens (once, to 64) and finds the pair that is."""
     from vmao_model.sampling import best_pairs_within
 
     xyz = torch.zeros(100, 3)
     xyz[:, 0] = torch.arange(100) * 0.001
     logits = (-0.1 * torch.arange(100.0)).view(1, 100, 1).expand(1, 100, 2).contiguous()
-    pairs, ok = best_pairs_within(logits, xyz, (0.05, 0.06), k=2, candidates=8, with_feasible=True)
+    pairs, ok = best_pairs_within(logits, xyz, (0.05, 0.06), k=2, candidates=16, with_feasible=True)
     d = (xyz[pairs[0, :, 0]] - xyz[pairs[0, :, 1]]).norm(dim=-1)
     assert ok.all() and ((d >= 0.05 - 1e-6) & (d <= 0.06 + 1e-6)).all(), d
     assert sorted(pairs[0].tolist()) == [[0, 50], [50, 0]]  # the most probable such pairs
