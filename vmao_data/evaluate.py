@@ -203,7 +203,8 @@ class _GroupSampler:
     P(g1 | p(0)) P(g2 | p(1)) ...): the first group's from the scan of the initial scene (``attempts``
     draws per part, tried in turn while nothing has moved), a later group's from a fresh scan taken
     by :func:`run_episode`'s ``before_group`` hook once the earlier groups have lifted their parts
-    (one draw: a failure after physical execution is the run's result). Poses come from the run's
+    (``attempts`` draws, the first the planner can plan executed; a failure after physical execution
+    is the run's result). Poses come from the run's
     perception on the same scan; the tuples are stored in the part frames of those poses. Every scan
     the run takes (also the controller's, :class:`ScanPerception`) is an :class:`Observation`."""
 
@@ -229,6 +230,7 @@ class _GroupSampler:
         self.renderer = RGBDRenderer(scene.model, cfg.scan_width, cfg.scan_height)
         self.scans, self.observed, self.maps = [], [], []  # per scan drawn on in the current attempt
         self.drawn: dict[int, tuple] = {}  # arm -> (ContactTuple, scan index) drawn by the hook
+        self.screens: list[dict] = []  # per later group reached: which of its draws could be planned
         self.observations: list[Observation] = []  # every scan of the run, all attempts
         self._last: tuple | None = None  # (data, time, Observation) of the latest scan
 
@@ -240,7 +242,7 @@ class _GroupSampler:
     def restart(self) -> None:
         """A new attempt: keep the first scan only, forget the later groups' draws."""
         self.scans, self.observed, self.maps = self.scans[:1], self.observed[:1], self.maps[:1]
-        self.drawn = {}
+        self.drawn, self.screens = {}, []
 
     def executed(self, contacts) -> list[tuple]:
         """(ContactTuple, scan index) per arm as executed: a later group's tuple drawn on its own
@@ -398,8 +400,13 @@ class _GroupSampler:
 
     def before_group(self, contacts_of_arm):
         """The ``before_group`` hook: a fresh scan of ``sim.d`` (the controller's own when it has just
-        perceived), one draw per arm of the group."""
-        from vmao_data.control import EpisodeFailure
+        perceived) and ``attempts`` draws per arm of the group; the group executes the first
+        combination, by the room it leaves the hands, that the grasp planner can plan in the scene
+        as it is (``control.plannable``: planning only — the paper resamples when no path is
+        found), else the first by room (the episode then fails with its planner's cause or plans
+        after moving the object, ``control.episode.grasp_with_repositioning``). Each screening is
+        kept in ``screens``."""
+        from vmao_data.control import EpisodeFailure, plannable
 
         def hook(sim, g, group):
             try:
@@ -411,7 +418,21 @@ class _GroupSampler:
                 raise EpisodeFailure("perception_failed", f"scan before group {g}: {e}") from None
             candidates = [[self.contact(p, draws[p], a) for a in range(len(draws[p][0]))] for p in parts]
             held = [c for k, c in enumerate(contacts_of_arm) if k not in group]
-            pick = self.by_room(candidates, held)[0]
+            upcoming = [k for k in range(len(contacts_of_arm)) if k not in group and k not in sim.held]
+            ranked = self.by_room(candidates, held)[:max(1, self.cfg.attempts)]
+            chosen, causes = None, []
+            for s, combo in enumerate(ranked):
+                trial = list(contacts_of_arm)
+                for j, k in enumerate(group):
+                    trial[k] = candidates[j][combo[j]]
+                failure = plannable(sim, group, trial, upcoming, stream=s)
+                if failure is None:
+                    chosen = s
+                    break
+                causes.append(failure.cause)
+            self.screens.append({"group": g, "tried": len(causes) + (chosen is not None), "chosen": chosen,
+                                 "failed": causes})
+            pick = ranked[chosen or 0]
             new = {k: candidates[j][pick[j]] for j, k in enumerate(group)}
             self.drawn.update({k: (c, len(self.scans) - 1) for k, c in new.items()})
             return new
@@ -581,7 +602,7 @@ def _run_one(cfg: EvaluateConfig, r: int, cell_dir: Path) -> dict:
                      for (c, g), a in zip(contacts, anticipated)],
         "scans": len(scans),
         "outcome": {"success": outcome.success, "cause": outcome.cause, "detail": outcome.detail},
-        "attempts": attempts, "pose_estimate_error_m": errors[0]["translation_m"] if errors else [],
+        "attempts": attempts, "later_groups": sampler.screens, "pose_estimate_error_m": errors[0]["translation_m"] if errors else [],
         "pose_estimates": errors, "probability": stem.with_suffix(".npz").name,
     }, indent=2, sort_keys=True))
     return {"run": r, "seed": seed, "success": outcome.success, "cause": outcome.cause, "attempts": attempts,

@@ -11,7 +11,8 @@ import pytest
 from typer.testing import CliRunner
 
 from vmao_data.cli import app
-from vmao_data.control import ContactTuple, EpisodeConfig, EpisodeFailure, demo_contacts, grasp_groups, run_episode
+from vmao_data.control import (ContactTuple, EpisodeConfig, EpisodeFailure, demo_contacts, grasp_groups, plannable,
+                               run_episode)
 from vmao_data.control.sim import EpisodeSim
 from vmao_data.scene import SceneConfig, build_scene
 
@@ -189,6 +190,40 @@ def test_unreachable_tuple_gives_ik_failed(good_scene):
     contacts[0] = ContactTuple(c.part, np.asarray(c.finger1) + far, np.asarray(c.finger2) + far)
     out = run_episode(good_scene, contacts, EpisodeConfig(order="sequential", seed=0))
     assert out.cause == "ik_failed", (out.cause, out.detail)
+
+
+def test_plannable_tries_a_plan_and_leaves_the_episode_as_it_was(good_scene):
+    """The evaluation screens a later group's draws by planning them (``plannable``); the screen must
+    not change the episode: the same random stream, state and holds before and after, and an
+    episode that screens its later group's contacts is the episode that does not."""
+    contacts = demo_contacts(good_scene, GOOD["seed"], "sequential")
+
+    def unreachable(k):  # arm k's tuple 2 m away along its part's axis
+        far, out = np.array([0.0, 2.0, 0.0]), list(contacts)
+        out[k] = ContactTuple(contacts[k].part, np.asarray(contacts[k].finger1) + far,
+                              np.asarray(contacts[k].finger2) + far)
+        return out
+
+    sim = EpisodeSim(good_scene, EpisodeConfig(order="sequential", seed=GOOD["seed"]))
+    stream, qpos = sim.rng.bit_generator.state, sim.d.qpos.copy()
+    assert plannable(sim, [0], contacts, [1]) is None
+    failure = plannable(sim, [0], unreachable(0), [1])
+    assert failure.cause == "ik_failed" and "arm0" in failure.detail
+    assert sim.rng.bit_generator.state == stream and (sim.d.qpos == qpos).all()
+    assert sim.held == {} and sim.plan_seconds == 0.0 and sim.events == []
+
+    verdicts = []
+
+    def screen(sim, g, group):
+        verdicts.append(plannable(sim, group, contacts, []))
+        verdicts.append(plannable(sim, group, unreachable(group[0]), []))
+        return None
+
+    cfg = EpisodeConfig(order="sequential", seed=GOOD["seed"])
+    plain, screened = run_episode(good_scene, contacts, cfg), run_episode(good_scene, contacts, cfg, before_group=screen)
+    assert len(verdicts) == 2 and verdicts[1] is not None  # the later group was reached and screened
+    assert plain.success and screened.success
+    assert plain.sim_steps == screened.sim_steps and (plain.final_part_poses == screened.final_part_poses).all()
 
 
 def test_unreachable_goal_gives_no_usable_grasp(good_scene):

@@ -175,11 +175,14 @@ def test_a_failure_after_execution_is_not_retried(catalog_assets, checkpoint, tm
     assert not moved_before_failure(Unplanned())
 
 
-def test_a_later_group_draws_on_a_fresh_scan_of_the_scene_it_meets(catalog_assets, checkpoint, tmp_path):
+def test_a_later_group_draws_on_a_fresh_scan_of_the_scene_it_meets(catalog_assets, checkpoint, tmp_path, monkeypatch):
     """Paper 3.2's factorisation: the second group's contacts come from a scan taken once the first
     group has lifted its part; that scan differs from the first where the part moved. The first group
-    grasps a seed demo here (the tiny model's draws rarely hold), so the episode gets that far."""
-    from vmao_data.control import EpisodeConfig, demo_contacts, run_episode
+    grasps a seed demo here (the tiny model's draws rarely hold), so the episode gets that far.
+    The group executes the first of its draws (by room) the planner can plan: here the planner's
+    verdict on the first two is reported as no path, and the third is executed."""
+    import vmao_data.control as control
+    from vmao_data.control import EpisodeConfig, EpisodeFailure, demo_contacts, run_episode
     from vmao_data.evaluate import _GroupSampler
     from vmao_data.explore import trial_seed
     from vmao_data.scene import SceneConfig, build_scene
@@ -190,6 +193,13 @@ def test_a_later_group_draws_on_a_fresh_scan_of_the_scene_it_meets(catalog_asset
     seed = trial_seed(1000, 0)
     scene = build_scene(SceneConfig(asset="pliers_b", assets_dir=catalog_assets, seed=seed))
     sampler = _GroupSampler(cfg, scene, load_model(checkpoint), seed)
+    real, screened = control.plannable, []
+
+    def first_two_unplannable(sim, group, trial, upcoming, stream=0):
+        screened.append((stream, [trial[k] for k in group], real(sim, group, trial, upcoming, stream)))
+        return EpisodeFailure("no_path", "reported") if stream < 2 else None
+
+    monkeypatch.setattr(control, "plannable", first_two_unplannable)
     try:
         first = sampler.scan()
         contacts = demo_contacts(scene, 0, "sequential")
@@ -197,6 +207,9 @@ def test_a_later_group_draws_on_a_fresh_scan_of_the_scene_it_meets(catalog_asset
                           before_group=sampler.before_group(contacts))
     finally:
         sampler.close()
+    assert [s for s, _, _ in screened] == [0, 1, 2]
+    assert sampler.screens == [{"group": 1, "tried": 3, "chosen": 2, "failed": ["no_path", "no_path"]}]
+    assert all(f is None or f.cause in ("no_path", "ik_failed") for _, _, f in screened)  # the real verdicts
     assert [p for _, p, _ in out.events][:5] == ["transit", "approach", "close", "lift", "hold"]
     assert len(sampler.scans) == 2
     second = sampler.scans[1]
@@ -209,6 +222,7 @@ def test_a_later_group_draws_on_a_fresh_scan_of_the_scene_it_meets(catalog_asset
     assert abs(table(second) - table(first)) < 0.01
     (arm, (contact, scan_index)), = sampler.drawn.items()
     assert scan_index == 1 and contact.part != root and contacts[arm].part == contact.part
+    assert screened[2][1] == [contact]  # the third screened draw is the one executed
     assert second.part[contact.index1] == contact.part and second.part[contact.index2] == contact.part
 
 

@@ -47,7 +47,7 @@ def object_com(scene, d) -> np.ndarray:
 
 
 __all__ = ["CAUSES", "ORDERS", "EpisodeConfig", "Outcome", "grasp_groups", "run_episode", "assign_arms",
-           "demo_contacts"]
+           "demo_contacts", "plannable"]
 
 
 def goal_errors(sim: EpisodeSim, perceived: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -170,6 +170,20 @@ def grasp_with_repositioning(sim: EpisodeSim, group: list[int], contacts: list[C
         except EpisodeFailure as f:
             if f.cause not in ("no_path", "ik_failed") or sim.lift_start is None or step == steps[-1]:
                 raise
+
+
+def plannable(sim: EpisodeSim, group: list[int], contacts: list[ContactTuple], upcoming: list[int],
+              stream: int = 0) -> EpisodeFailure | None:
+    """Whether the group's grasps can be planned in the scene as it is now: None, or the planning
+    failure (``no_path``, ``ik_failed``). Planning only, on :meth:`EpisodeSim.planning_copy`
+    (random stream ``stream``): nothing moves and the episode's own stream is left as it was."""
+    try:
+        GraspPlanner(sim.planning_copy(stream)).plan_group(group, contacts, upcoming)
+    except EpisodeFailure as f:
+        if f.cause not in ("no_path", "ik_failed"):
+            raise
+        return f
+    return None
 
 
 def assign_arms(scene, part_contacts: list[ContactTuple], poses: np.ndarray | None = None) -> list[ContactTuple]:

@@ -75,6 +75,20 @@ class EpisodeSim:
         self.plan_model = scene.margin_model(arm_geoms, max(cfg.arm_clearance, 0.0))
         self.plan_data = mujoco.MjData(self.plan_model)
 
+    def planning_copy(self, stream: int) -> "EpisodeSim":
+        """This episode's state for trying plans that will not be executed (which of several contact
+        tuples can be planned): the same simulation and belief, read only, but its own random stream
+        (``stream``), planning data and plan bookkeeping, so that the episode goes on as if the
+        trials had never been made (its replay from the chosen tuple alone is exact)."""
+        import copy
+
+        c = copy.copy(self)
+        c.rng = np.random.default_rng([self.cfg.seed, 0x5EED, 1 + stream])
+        c.scratch, c.plan_data = mujoco.MjData(self.m), mujoco.MjData(self.plan_model)
+        c.held, c.final_posture, c.lift_posture = dict(self.held), dict(self.final_posture), dict(self.lift_posture)
+        c.plan_seconds, c.events, c.observer = 0.0, [], None
+        return c
+
     # --- events -------------------------------------------------------------------------------
     def mark(self, phase: str, detail: str = "") -> None:
         self.events.append((float(self.d.time), phase, detail))
