@@ -520,7 +520,8 @@ def evaluate_cmd(
     order: str = typer.Option("sequential", help="sequential | parallel | sequential-parallel"),
     runs: int = typer.Option(50, help="Seeded runs."),
     seed: int = typer.Option(1000, help="Base seed of the runs."),
-    attempts: int = typer.Option(5, help="Contact samples per run when a grasp cannot be planned."),
+    attempts: int = typer.Option(5, help="Contact tuples executed per run while the first grasp cannot be "
+                                 "planned (before anything moves); 3x as many draws a part are screened."),
     perception: str = typer.Option("estimated", help="estimated: part poses and joints from ICP on fresh scans, for "
                                                      "sampling and for the controller; oracle: the simulator's truth."),
     depth_noise: float = typer.Option(0.0, help="Gaussian noise on the scans' depth (standard deviation, metres)."),

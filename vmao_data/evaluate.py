@@ -31,14 +31,16 @@ seeded by the scene; 0 keeps the scans bit for bit as without it.
 
 Each grasp group draws from the scene it meets (paper 3.2): before a later group plans, the scene
 is scanned again (the earlier groups' parts lifted), poses are estimated on that scan, and the
-group's tuples are drawn on it. The first scan gives ``attempts`` draws per part; their
+group's tuples are drawn on it. Sampling gives many options and motion planning picks among
+them (paper, section 1): the first scan gives ``SCREEN_DRAWS x attempts`` draws per part; their
 combinations are tried in the way a person picks seed demos (``control.demo_contacts``): by the
 room they leave between the hands (``control.HandRoom``), those the grasp planner can realise
 (first group grasped, the later arms left room once it has lifted; planning only, nothing moves)
 first. A run whose first grasp still cannot be planned (IK failed or no path, before any arm
-moved) takes the next combination, up to ``attempts``; a later group takes, of its ``attempts``
-draws on its own scan, the one that leaves the held hands the most room, and a planning failure
-there, after the first group has grasped and moved, ends the run as a failure. A pair's fingers
+moved) executes the next combination, up to ``attempts``; a later group executes, of its
+``SCREEN_DRAWS x attempts`` draws on its own scan ranked by the room they leave the held hands,
+the first the planner can plan there (``control.plannable``, planning only), and a planning
+failure there, after the first group has grasped and moved, ends the run as a failure. A pair's fingers
 are given the order of its part's seed demos (a parallel gripper's fingers are alike; the order
 sets the wrist's turn). Every number in the table comes from executed episodes.
 
@@ -83,6 +85,10 @@ PERCEPTION_NOTE = ("estimated: part poses and joint values from ICP on fresh sca
                    "part models; oracle: the simulator's poses and the renderer's segmentation; "
                    "-depthXmm: Gaussian depth noise of X mm on the scans")  # what a table's perception modes mean
 MASK_WITHIN = 0.005  # m: a scan point farther from every posed part model is not on the object
+# Draws per part the planner screens, per executable attempt. laptop_c parallel, 50 runs estimated,
+# one checkpoint: with 1 (5 draws a part) 5 runs ended `no_path` after 5 attempts, 39 succeeded;
+# with 3, 44 (no `no_path`); sequential (with the later group's screen) 43 -> 46.
+SCREEN_DRAWS = 3
 
 
 def perception_mode(perception: str, depth_noise: float) -> str:
@@ -101,7 +107,7 @@ class EvaluateConfig:
     order: str = "sequential"
     runs: int = 50
     seed: int = 1000  # disjoint from exploration seeds by default
-    attempts: int = 5  # samples per run when the grasp cannot be planned
+    attempts: int = 5  # executions per run while the first grasp cannot be planned (SCREEN_DRAWS x as many draws)
     perception: str = "estimated"  # estimated | oracle (see the module docstring)
     depth_noise: float = 0.0  # m, Gaussian noise on each rendered depth of the scans (0: none)
     track_period: float = 0.0  # s between rescans while approaching a hanging part (0: at its start only)
@@ -413,13 +419,13 @@ class _GroupSampler:
                 scan = self.scan(sim.d, f"group {g}")
                 parts = [contacts_of_arm[k].part for k in group]
                 # an earlier group lifted the object: no closing-axis limit
-                draws = self.draws(scan, parts, self.cfg.attempts, stream=g, on_table=False)
+                draws = self.draws(scan, parts, self.cfg.attempts * SCREEN_DRAWS, stream=g, on_table=False)
             except PerceptionFailed as e:  # the run's outcome, not a crash of the evaluation
                 raise EpisodeFailure("perception_failed", f"scan before group {g}: {e}") from None
             candidates = [[self.contact(p, draws[p], a) for a in range(len(draws[p][0]))] for p in parts]
             held = [c for k, c in enumerate(contacts_of_arm) if k not in group]
             upcoming = [k for k in range(len(contacts_of_arm)) if k not in group and k not in sim.held]
-            ranked = self.by_room(candidates, held)[:max(1, self.cfg.attempts)]
+            ranked = self.by_room(candidates, held)[:self.cfg.attempts * SCREEN_DRAWS]
             chosen, causes = None, []
             for s, combo in enumerate(ranked):
                 trial = list(contacts_of_arm)
@@ -483,7 +489,7 @@ def demo_closing_axes(scene) -> dict[int, np.ndarray]:
 
 
 def _attempt_order(sampler: "_GroupSampler", candidates: list[list], first_group: set[int],
-                   planner=None, arms_of=None) -> list[tuple[int, ...]]:
+                   planner=None, arms_of=None, limit: int | None = None) -> list[tuple[int, ...]]:
     """The draw combinations a run tries in turn (as many as a part has draws), as a person picks
     seed demos (:func:`control.demo_contacts`): ranked by the room they leave the hands
     (:class:`control.HandRoom`, at the first scan's estimate; ties: the more probable draws); with
@@ -492,6 +498,7 @@ def _attempt_order(sampler: "_GroupSampler", candidates: list[list], first_group
     choice of the first group's draws. ``arms_of(combo)``: its contact tuples in arm order and
     (first group's arms, later arms)."""
     P = len(candidates)
+    limit = max(len(c) for c in candidates) if limit is None else limit
 
     def first_of(combo):
         return tuple(combo[p] for p in range(P) if p in first_group)
@@ -507,7 +514,7 @@ def _attempt_order(sampler: "_GroupSampler", candidates: list[list], first_group
             if planner.feasible(group, contacts, later, cache):
                 feasible.add(combo)
                 firsts.add(first_of(combo))
-                if len(firsts) >= max(len(c) for c in candidates):
+                if len(firsts) >= limit:
                     break
         ranked = [c for c in ranked if c in feasible] + [c for c in ranked if c not in feasible]
     order, seen = [], set()
@@ -515,7 +522,7 @@ def _attempt_order(sampler: "_GroupSampler", candidates: list[list], first_group
         if first_of(combo) not in seen:
             seen.add(first_of(combo))
             order.append(combo)
-    return order[:max(len(c) for c in candidates)]
+    return order[:limit]
 
 
 def _run_one(cfg: EvaluateConfig, r: int, cell_dir: Path) -> dict:
@@ -542,7 +549,7 @@ def _run_one(cfg: EvaluateConfig, r: int, cell_dir: Path) -> dict:
             parts = list(range(len(scene.part_names)))
             # Every part drawn on the first scan: the first group grasps its draws; a later group's are
             # what the planner anticipates for it (room to leave) until its own scan replaces them.
-            draws = sampler.draws(first, parts, cfg.attempts, stream=0, on_table=True)
+            draws = sampler.draws(first, parts, cfg.attempts * SCREEN_DRAWS, stream=0, on_table=True)
         except PerceptionFailed as e:  # nothing to execute: the run fails on perception
             P = len(scene.part_names)
             outcome = Outcome(False, "perception_failed", str(e), np.full((P, 2), np.nan),
@@ -551,7 +558,7 @@ def _run_one(cfg: EvaluateConfig, r: int, cell_dir: Path) -> dict:
         if outcome is None:
             first_group = set(grasp_groups(cfg.order, len(parts))[0])
             believed = sampler.estimates[0] if sampler.estimated else None  # oracle: the initial truth
-            candidates = [[sampler.contact(i, draws[i], a) for a in range(cfg.attempts)] for i in parts]
+            candidates = [[sampler.contact(i, draws[i], a) for a in range(len(draws[i][0]))] for i in parts]
             groups = grasp_groups(cfg.order, len(parts))
 
             def arms_of(combo):
@@ -563,7 +570,8 @@ def _run_one(cfg: EvaluateConfig, r: int, cell_dir: Path) -> dict:
             plan_sim = EpisodeSim(scene, EpisodeConfig(order=cfg.order, seed=seed), perception=perception)
             plan_sim.perceive("plan")
             planner = GraspPlanner(plan_sim)
-            for a, combo in enumerate(_attempt_order(sampler, candidates, first_group, planner, arms_of)):
+            for a, combo in enumerate(_attempt_order(sampler, candidates, first_group, planner, arms_of,
+                                                     limit=cfg.attempts)):
                 attempts = a + 1
                 sampler.restart()
                 contacts = assign_arms(scene, [candidates[i][combo[i]] for i in parts], believed)
