@@ -206,11 +206,11 @@ class PerceptionFailed(VmaoError):
 
 class _GroupSampler:
     """Contact tuples for one run, each grasp group's drawn from the scan it meets (paper 3.2:
-    P(g1 | p(0)) P(g2 | p(1)) ...): the first group's from the scan of the initial scene (``attempts``
-    draws per part, tried in turn while nothing has moved), a later group's from a fresh scan taken
-    by :func:`run_episode`'s ``before_group`` hook once the earlier groups have lifted their parts
-    (``attempts`` draws, the first the planner can plan executed; a failure after physical execution
-    is the run's result). Poses come from the run's
+    P(g1 | p(0)) P(g2 | p(1)) ...): the first group's from the scan of the initial scene
+    (``SCREEN_DRAWS x attempts`` draws per part, up to ``attempts`` executed in turn while nothing has
+    moved), a later group's from a fresh scan taken by :func:`run_episode`'s ``before_group`` hook
+    once the earlier groups have lifted their parts (as many draws, the first the planner can plan
+    executed; a failure after physical execution is the run's result). Poses come from the run's
     perception on the same scan; the tuples are stored in the part frames of those poses. Every scan
     the run takes (also the controller's, :class:`ScanPerception`) is an :class:`Observation`."""
 
@@ -406,10 +406,10 @@ class _GroupSampler:
 
     def before_group(self, contacts_of_arm):
         """The ``before_group`` hook: a fresh scan of ``sim.d`` (the controller's own when it has just
-        perceived) and ``attempts`` draws per arm of the group; the group executes the first
-        combination, by the room it leaves the hands, that the grasp planner can plan in the scene
-        as it is (``control.plannable``: planning only — the paper resamples when no path is
-        found), else the first by room (the episode then fails with its planner's cause or plans
+        perceived) and ``SCREEN_DRAWS x attempts`` draws per arm of the group; the group executes
+        the first combination, by the room it leaves the hands, that the grasp planner can plan in
+        the scene as it is (``control.plannable``: planning only; sampling gives the planner options
+        to choose from, paper section 1), else the first by room (the episode then fails with its planner's cause or plans
         after moving the object, ``control.episode.grasp_with_repositioning``). Each screening is
         kept in ``screens``."""
         from vmao_data.control import EpisodeFailure, plannable
@@ -490,8 +490,8 @@ def demo_closing_axes(scene) -> dict[int, np.ndarray]:
 
 def _attempt_order(sampler: "_GroupSampler", candidates: list[list], first_group: set[int],
                    planner=None, arms_of=None, limit: int | None = None) -> list[tuple[int, ...]]:
-    """The draw combinations a run tries in turn (as many as a part has draws), as a person picks
-    seed demos (:func:`control.demo_contacts`): ranked by the room they leave the hands
+    """The draw combinations a run tries in turn (``limit`` of them; default: as many as a part has
+    draws), as a person picks seed demos (:func:`control.demo_contacts`): ranked by the room they leave the hands
     (:class:`control.HandRoom`, at the first scan's estimate; ties: the more probable draws); with
     a ``planner`` (``GraspPlanner.feasible``, planning only, nothing moves), those whose first group
     can be grasped leaving the later arms room once it has lifted come first. One combination per
