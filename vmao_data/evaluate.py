@@ -89,6 +89,9 @@ MASK_WITHIN = 0.005  # m: a scan point farther from every posed part model is no
 # one checkpoint: with 1 (5 draws a part) 5 runs ended `no_path` after 5 attempts, 39 succeeded;
 # with 3, 44 (no `no_path`); sequential (with the later group's screen) 43 -> 46.
 SCREEN_DRAWS = 3
+# Latent codes drawn per kept draw of the CVAE: the draws are the codes with the most probability on
+# the part (vmao_model.sampling.sample_contact_tuples, code_pool).
+CODE_POOL = 4
 
 
 def perception_mode(perception: str, depth_noise: float) -> str:
@@ -330,6 +333,7 @@ class _GroupSampler:
                        f"in scan {len(self.scans) - 1}")
                 raise PerceptionFailed(msg) if self.estimated else VmaoError(msg)
             idx, pts = sample_contact_tuples(self.model, xyz, rgb, mask, k, generator=gen, width=self.width[i],
+                                             code_pool=CODE_POOL,
                                              max_rise=self.max_rise if on_table else None, normals=normals)
             out[i] = (idx.numpy(), pts.numpy(), normals.numpy()[idx.numpy()])
         return out

@@ -65,6 +65,17 @@ def model_config_to_dict(cfg: ModelConfig) -> dict:
     return {k: _lists(v) for k, v in dataclasses.asdict(cfg).items()}
 
 
+# ModelConfig fields added after checkpoints were first written, with the value that reproduces the
+# network and loss of a checkpoint that lacks them (not today's defaults).
+LEGACY_MODEL_CONFIG = {"free_bits": 0.0, "latent_inject": "coarsest", "contact_centroids": False,
+                       "xyz_features": False}
+
+
+def stored_model_config(d: dict) -> dict:
+    """A checkpoint's stored model config with the fields it predates filled in as it was trained."""
+    return {**LEGACY_MODEL_CONFIG, **d}
+
+
 def model_config_from_dict(d: dict) -> ModelConfig:
     """Inverse of :func:`model_config_to_dict` (lists back to tuples); unknown keys are refused."""
     known = {f.name for f in dataclasses.fields(ModelConfig)}
@@ -135,7 +146,7 @@ class Checkpoint:
 
     @property
     def model_config(self) -> ModelConfig:
-        return model_config_from_dict(self.payload["model_config"])
+        return model_config_from_dict(stored_model_config(self.payload["model_config"]))
 
     @property
     def train_config(self) -> dict:

@@ -5,12 +5,19 @@ Inputs are one scene per batch row: ``xyz [B, N, 3]`` (metres), ``rgb [B, N, 3]`
 per gripper finger, values in [0, 1]; see :mod:`vmao_model.labels`).
 
 - ``F_rgb`` (:class:`PointNetEncoder`): set abstraction levels on xyz + rgb giving
-  ``h1, h2, h3`` (8192 -> 1024 -> 256 -> 64 points by default).
+  ``h1, h2, h3`` (8192 -> 1024 -> 256 -> 64 points by default); by default each point's xyz
+  is a feature beside its RGB (``ModelConfig.xyz_features``).
 - ``F_c`` (:class:`PosteriorEncoder`): the same architecture on xyz + rgb + contact, then a
-  global max-pool and an MLP giving ``mu, logvar`` of ``q(z | p_c, p_rgb)``.
+  global max-pool and an MLP giving ``mu, logvar`` of ``q(z | p_c, p_rgb)``; by default it also
+  reads the label-weighted contact positions (``contact_centroids``).
 - ``G`` (:class:`ContactDecoder`): ``z`` broadcast to every point of ``h3`` and
-  concatenated; set upconv layers through ``h2``, ``h1`` and up to the input points give
-  logits ``[B, N, 2]``.
+  concatenated (by default also to every later layer's input, ``latent_inject="every"``);
+  set upconv layers through ``h2``, ``h1`` and up to the input points give logits ``[B, N, 2]``.
+
+The defaults differ from a literal reading of the paper in those three places and in free bits,
+because without them the posterior collapsed on our data (see :class:`ModelConfig`);
+``xyz_features=False, contact_centroids=False, latent_inject="coarsest", free_bits=0`` is the
+literal network (and what checkpoints from before these options were trained with).
 
 :class:`Top1Baseline` is ``F_rgb`` + ``G`` without ``z``: the paper's deterministic baseline,
 the same network the CVAE uses at inference minus the latent code.
@@ -61,9 +68,23 @@ class ModelConfig:
     contact_channels: int = 2
     latent_dim: int = 16
     beta: float = 1e-3
+    # The next four keep the posterior from collapsing where the data has several modes (a parallel
+    # pliers scan: one arm's grasp on each handle). With all four off (the paper's network read
+    # literally) every code decoded the same map on pliers_b parallel; with them on, different codes
+    # put 4-91 % of finger 1's mass on handle 0 (see README, "latent modes").
     # "Free bits" (Kingma et al. 2016): each latent dim's KL counts only above this many nats (batch
     # mean), so the posterior may carry that much about the contacts at no cost. 0: the plain KL.
-    free_bits: float = 0.0
+    free_bits: float = 0.5
+    # where the decoder reads z: "coarsest" (concatenated to the coarsest level's features only) or
+    # "every" (also to the input of every up layer and of the head: a skip path from z to the output)
+    latent_inject: str = "every"
+    # every input point's xyz (world frame, metres) joins its RGB as a feature (as PointNet++ does for
+    # semantic segmentation), in both encoders, so every level knows where it is, not only its shape:
+    # the two handles look alike, and z can only name one of them by where it is
+    xyz_features: bool = True
+    # F_c also reads, per finger channel, the label-weighted mean position of the scan (world frame, m):
+    # where the contacts are, which a max-pool over local features cannot say
+    contact_centroids: bool = True
     norm: bool = True  # BatchNorm in the shared MLPs
 
     def __post_init__(self):
@@ -79,6 +100,8 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.final_layer must be 'upconv' or 'fp', got {self.final_layer!r}")
         if not self.free_bits >= 0.0:
             raise ValueError(f"ModelConfig.free_bits must be >= 0 nats, got {self.free_bits}")
+        if self.latent_inject not in ("coarsest", "every"):
+            raise ValueError(f"ModelConfig.latent_inject must be 'coarsest' or 'every', got {self.latent_inject!r}")
         if self.latent_dim < 1:
             raise ValueError(f"ModelConfig.latent_dim must be >= 1, got {self.latent_dim}")
 
@@ -141,17 +164,23 @@ class PosteriorEncoder(nn.Module):
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
-        self.encoder = PointNetEncoder(cfg.rgb_channels + cfg.contact_channels, cfg)
+        self.encoder = PointNetEncoder(point_channels(cfg) + cfg.contact_channels, cfg)
+        self.xyz_features = cfg.xyz_features
         self.mlp = (SharedMLP(self.encoder.out_channels, cfg.posterior_mlp, norm=False)
                     if cfg.posterior_mlp else nn.Identity())
         width = cfg.posterior_mlp[-1] if cfg.posterior_mlp else self.encoder.out_channels
-        self.out = nn.Linear(width, 2 * cfg.latent_dim)
+        self.centroids = cfg.contact_centroids
+        self.out = nn.Linear(width + (3 * cfg.contact_channels if cfg.contact_centroids else 0), 2 * cfg.latent_dim)
 
     def forward(self, xyz: torch.Tensor, rgb: torch.Tensor, contact: torch.Tensor,
                 indices: list[SAIndices] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        levels, _ = self.encoder(xyz, torch.cat([rgb, contact], dim=-1), indices)
-        pooled = levels[-1].features.max(dim=1).values  # [B, C3]
-        mu, logvar = self.out(self.mlp(pooled)).chunk(2, dim=-1)
+        feats = [rgb, xyz, contact] if self.xyz_features else [rgb, contact]
+        levels, _ = self.encoder(xyz, torch.cat(feats, dim=-1), indices)
+        pooled = self.mlp(levels[-1].features.max(dim=1).values)  # [B, C3]
+        if self.centroids:  # [B, C, 3] -> [B, 3C]: per channel, sum_j p_jc x_j / sum_j p_jc
+            w = contact / contact.sum(dim=1, keepdim=True).clamp_min(1e-6)
+            pooled = torch.cat([pooled, torch.einsum("bnc,bnd->bcd", w, xyz).flatten(1)], dim=-1)
+        mu, logvar = self.out(pooled).chunk(2, dim=-1)
         return mu, logvar
 
 
@@ -167,10 +196,13 @@ class ContactDecoder(nn.Module):
     def __init__(self, cfg: ModelConfig, latent_dim: int):
         super().__init__()
         self.latent_dim = latent_dim
-        level_channels = [cfg.rgb_channels] + [mlp[-1] for mlp in cfg.sa_mlps]
+        self.every = cfg.latent_inject == "every" and latent_dim > 0
+        extra = latent_dim if self.every else 0  # z channels added to each later layer's input
+        level_channels = [point_channels(cfg)] + [mlp[-1] for mlp in cfg.sa_mlps]
         src = level_channels[-1] + latent_dim
         self.ups = nn.ModuleList()
         for i, target in enumerate(reversed(range(len(cfg.npoints)))):
+            src += extra if i else 0
             skip = level_channels[target]
             if target == 0 and cfg.final_layer == "fp":
                 up = FeaturePropagation(src, skip, cfg.up_post_mlps[i], cfg.norm, k=FP_NEIGHBOURS)
@@ -179,6 +211,7 @@ class ContactDecoder(nn.Module):
                                cfg.up_mlps[i], cfg.up_post_mlps[i], cfg.norm)
             self.ups.append(up)
             src = up.out_channels
+        src += extra
         hidden = [SharedMLP(src, cfg.head_mlp, cfg.norm)] if cfg.head_mlp else []
         self.head = nn.Sequential(*hidden, nn.Linear(cfg.head_mlp[-1] if cfg.head_mlp else src,
                                                      cfg.contact_channels))
@@ -196,8 +229,20 @@ class ContactDecoder(nn.Module):
         x = top
         for i, up in enumerate(self.ups):
             src, dst = levels[L - i], levels[L - i - 1]
+            if i and self.every:
+                x = _with_z(x, z)
             x = up(src.xyz, x, dst.xyz, dst.features, None if neighbours is None else neighbours[i])
-        return self.head(x)
+        return self.head(_with_z(x, z) if self.every else x)
+
+
+def _with_z(x: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+    """``x [B, S, C]``, ``z [B, D]`` -> ``[B, S, C + D]``: z broadcast to every point and appended."""
+    return torch.cat([x, z.unsqueeze(1).expand(-1, x.shape[1], -1)], dim=-1)
+
+
+def point_channels(cfg: ModelConfig) -> int:
+    """Feature channels of an input point: RGB, plus xyz with ``cfg.xyz_features``."""
+    return cfg.rgb_channels + (3 if cfg.xyz_features else 0)
 
 
 def use_reference_layers(model: nn.Module) -> nn.Module:
@@ -244,7 +289,7 @@ class _ContactNet(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.latent_dim = latent_dim
-        self.encoder = PointNetEncoder(cfg.rgb_channels, cfg)
+        self.encoder = PointNetEncoder(point_channels(cfg), cfg)
         self.decoder = ContactDecoder(cfg, latent_dim)
 
     def check_inputs(self, xyz: torch.Tensor, rgb: torch.Tensor, contact: torch.Tensor | None,
@@ -273,7 +318,8 @@ class _ContactNet(nn.Module):
 
     def encode(self, xyz: torch.Tensor, rgb: torch.Tensor, geometry: Geometry | None = None) -> list[Level]:
         """``F_rgb``: levels 0..L (``h1..hL`` are levels 1..L)."""
-        levels, _ = self.encoder(xyz, rgb, (geometry or self.geometry(xyz)).sa)
+        feats = torch.cat([rgb, xyz], dim=-1) if self.cfg.xyz_features else rgb
+        levels, _ = self.encoder(xyz, feats, (geometry or self.geometry(xyz)).sa)
         return levels
 
     def loss(self, out: ContactOutput, target: torch.Tensor) -> LossTerms:

@@ -156,6 +156,7 @@ def sample_contact_tuples(
     normals: torch.Tensor | None = None,
     min_facing: float = ANTIPODAL_COS,
     separation: float = DRAW_SEPARATION,
+    code_pool: int = 1,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """K contact tuples for one scene.
 
@@ -169,7 +170,13 @@ def sample_contact_tuples(
     ``width``): the closing axis's largest sine above the horizontal (:func:`best_pairs_within`).
     ``normals [N, 3]`` (with ``width``): outward surface normals; feasible pairs are antipodal.
     With ``width``, the CVAE's rows are also set apart (:func:`distinct_draws`, ``separation`` m).
+    ``code_pool`` (CVAE): draw ``code_pool * k`` codes and keep the ``k`` whose maps put the most
+    probability inside the mask (both fingers), in draw order -- sampling conditioned on the part:
+    where the codes separate the modes (one handle or the other) a code of the other part's mode
+    would otherwise be spent on its map's faint tail inside this one. 1: every code drawn is kept.
     """
+    if isinstance(code_pool, bool) or not isinstance(code_pool, int) or code_pool < 1:
+        raise ValueError(f"sample_contact_tuples: code_pool must be a positive int, got {code_pool!r}")
     if not isinstance(model, (ContactCVAE, Top1Baseline)):
         raise TypeError(f"sample_contact_tuples: expected ContactCVAE or Top1Baseline, got {type(model).__name__}")
     xyz, rgb, mask = torch.as_tensor(xyz), torch.as_tensor(rgb), torch.as_tensor(affordance_mask)
@@ -197,22 +204,26 @@ def sample_contact_tuples(
                                                normals=nrm, min_facing=min_facing, with_feasible=True)  # [1, pool, 2]
                 indices = distinct_draws(ranked.expand(k, -1, -1), ok.expand(k, -1), xyz_b[0], separation)
         else:
-            z = model.sample_z(k, generator)
-            chunks = []
+            z = model.sample_z(k * code_pool, generator)
+            chunks, inside = [], []
             for zc in z.split(decode_batch):
                 b = zc.shape[0]
                 levels_b = [Level(l.xyz.expand(b, -1, -1), l.features.expand(b, -1, -1)) for l in levels]
                 logits = model.decoder(levels_b, zc, geometry.expand(b).up)
+                inside.append((torch.sigmoid(logits) * mask_d.view(1, -1, 1)).sum((1, 2)))  # [b]
                 logits = logits.masked_fill(~mask_d.view(1, -1, 1), float("-inf"))
                 if width is None:
                     chunks.append(logits.argmax(dim=1)[:, None])  # [b, 1, 2]
                 else:
                     chunks.append(best_pairs_within(logits, xyz_b[0], width, pool, max_rise=max_rise, normals=nrm,
                                                     min_facing=min_facing, with_feasible=True))  # [b, pool, 2], [b, pool]
+            # the k codes with the most mass inside the mask, in draw order (stable: ties keep the first)
+            order = torch.sort(torch.cat(inside), descending=True, stable=True).indices[:k]
+            keep = torch.sort(order).values
             if width is None:
-                indices = torch.cat(chunks)[:, 0]
+                indices = torch.cat(chunks)[keep, 0]
             else:  # [k, pool, 2]: per code, its best pairs
-                ranked, ok = torch.cat([c[0] for c in chunks]), torch.cat([c[1] for c in chunks])
+                ranked, ok = torch.cat([c[0] for c in chunks])[keep], torch.cat([c[1] for c in chunks])[keep]
                 indices = distinct_draws(ranked, ok, xyz_b[0], separation)
     finally:
         model.train(was_training)

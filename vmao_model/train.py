@@ -242,7 +242,8 @@ def _existing(cfg: TrainConfig, ds: Dataset) -> Checkpoint | None:
             raise TrainError(f"{out} holds something else ({others[0]}, ...): not a training run folder")
         return None
     ckpt = load_checkpoint(out / LAST)
-    mine, theirs = _identity(cfg.to_dict()), _identity(ckpt.train_config)
+    mine = _identity(cfg.to_dict())
+    theirs = _identity({**ckpt.train_config, "model_config": model_config_to_dict(ckpt.model_config)})
     diff = [f"{k}: {theirs[k]!r} (run) != {mine[k]!r} (now)" for k in IDENTITY if mine[k] != theirs[k]]
     if diff:
         raise TrainError(f"{out} holds a run with a different config, refusing to resume it: "

@@ -36,6 +36,7 @@ def test_default_config_follows_the_paper():
         ({"npoints": (16, 64, 4)}, "decrease"),
         ({"final_layer": "linear"}, "final_layer"),
         ({"latent_dim": 0}, "latent_dim"),
+        ({"latent_inject": "top"}, "latent_inject"),
     ],
 )
 def test_config_rejects_inconsistent_settings(tiny_config, changes, match):
@@ -53,7 +54,7 @@ def test_every_level_has_the_documented_shape(tiny_config, scenes):
     levels = model.encode(scenes.xyz, scenes.rgb, geometry)
     B, N = scenes.xyz.shape[:2]
     assert [tuple(l.xyz.shape) for l in levels] == [(B, N, 3), (B, 64, 3), (B, 16, 3), (B, 4, 3)]
-    assert [l.features.shape[-1] for l in levels] == [3, 32, 64, 64]
+    assert [l.features.shape[-1] for l in levels] == [6, 32, 64, 64]  # level 0: rgb + xyz
     assert [tuple(i.neighbours.shape) for i in geometry.sa] == [(B, 64, 16), (B, 16, 16), (B, 4, 8)]
     # decoder layers, coarsest first: ball neighbours among the coarser level's points
     assert [tuple(u.shape) for u in geometry.up] == [(B, 16, 4), (B, 64, 8), (B, N, 8)]
@@ -83,10 +84,15 @@ def test_top1_has_no_latent_and_shares_the_cvae_layers(tiny_config, scenes):
     top1, cvae = Top1Baseline(tiny_config), ContactCVAE(tiny_config)
     assert top1.latent_dim == 0 and not hasattr(top1, "posterior")
     assert not any(name.startswith("posterior") for name, _ in top1.named_parameters())
-    # Same encoder; the decoder differs only by the latent_dim extra inputs of its first layer.
-    first = cvae.decoder.ups[0].mlp.linears[0]
-    extra = tiny_config.latent_dim * first.out_features
-    assert _n_params(cvae) - _n_params(top1) == _n_params(cvae.posterior) + extra
+    # Same encoder; the decoder differs only by the latent_dim extra inputs of the layers reading z:
+    # the first up layer's (latent_inject="coarsest"), and every up layer's and the head's ("every").
+    for inject in ("coarsest", "every"):
+        cfg = dataclasses.replace(tiny_config, latent_inject=inject)
+        t, c = Top1Baseline(cfg), ContactCVAE(cfg)
+        readers = [up.mlp.linears[0] for up in c.decoder.ups][: 1 if inject == "coarsest" else None]
+        readers += [c.decoder.head[0].linears[0]] if inject == "every" else []
+        extra = tiny_config.latent_dim * sum(layer.out_features for layer in readers)
+        assert _n_params(c) - _n_params(t) == _n_params(c.posterior) + extra
     assert type(top1.encoder) is type(cvae.encoder) and type(top1.decoder) is type(cvae.decoder)
     out = top1(scenes.xyz, scenes.rgb, scenes.labels)
     assert out.logits.shape == (4, 256, 2) and out.mu is None and out.z is None
@@ -281,3 +287,50 @@ def test_checkpoint_round_trip(tiny_config, scenes, tmp_path):
     model.eval(), restored.eval()
     with torch.no_grad():
         assert torch.equal(model(scenes.xyz, scenes.rgb, z=z).logits, restored(scenes.xyz, scenes.rgb, z=z).logits)
+
+
+# ----------------------------------------------------------------------------- where z and positions enter
+
+
+def test_every_decoder_layer_reads_z_with_latent_inject_every(tiny_config, scenes):
+    """latent_inject="every": each up layer after the first and the head get latent_dim more input
+    channels, and z changes the map; Top-1 (no z) is the same network either way."""
+    plain = ContactCVAE(dataclasses.replace(tiny_config, latent_inject="coarsest"))
+    every = ContactCVAE(dataclasses.replace(tiny_config, latent_inject="every"))
+    d = tiny_config.latent_dim
+    inputs = lambda m: [up.mlp.linears[0].in_features for up in m.decoder.ups] + [m.decoder.head[0].linears[0].in_features]
+    assert [b - a for a, b in zip(inputs(plain), inputs(every))] == [0, d, d, d]
+    top1 = lambda cfg: [tuple(p.shape) for p in Top1Baseline(cfg).parameters()]
+    assert top1(tiny_config) == top1(dataclasses.replace(tiny_config, latent_inject="every"))
+    every.eval()
+    with torch.no_grad():
+        a = every(scenes.xyz, scenes.rgb, z=torch.zeros(4, d)).logits
+        b = every(scenes.xyz, scenes.rgb, z=torch.ones(4, d)).logits
+    assert a.shape == (4, scenes.xyz.shape[1], 2) and not torch.allclose(a, b)
+
+
+def test_xyz_features_make_the_map_depend_on_where_the_scene_is(tiny_config, scenes):
+    """Without xyz_features the network sees positions only relative to its centroids, so a scene moved
+    as a whole gives the same map; with them (xyz beside RGB at every input point) it does not."""
+    shift = torch.tensor([0.05, -0.03, 0.0])
+    for xyz_features in (False, True):
+        torch.manual_seed(0)
+        model = Top1Baseline(dataclasses.replace(tiny_config, xyz_features=xyz_features)).eval()
+        with torch.no_grad():
+            here = model(scenes.xyz, scenes.rgb).logits
+            there = model(scenes.xyz + shift, scenes.rgb).logits
+        assert torch.allclose(here, there, atol=1e-5) != xyz_features
+    assert model.encode(scenes.xyz, scenes.rgb)[0].features.shape[-1] == 6  # rgb + xyz
+
+
+def test_posterior_reads_the_label_weighted_contact_positions(tiny_config, scenes):
+    """contact_centroids: F_c's output layer also reads, per finger channel, sum_j p_j x_j / sum_j p_j."""
+    model = ContactCVAE(dataclasses.replace(tiny_config, contact_centroids=True))
+    seen = {}
+    model.posterior.out.register_forward_pre_hook(lambda m, args: seen.update(x=args[0]))
+    model(scenes.xyz, scenes.rgb, scenes.labels)
+    p = scenes.labels
+    want = torch.stack([(p[..., c:c + 1] * scenes.xyz).sum(1) / p[..., c:c + 1].sum(1) for c in (0, 1)], 1)  # [B, 2, 3]
+    torch.testing.assert_close(seen["x"][:, -6:], want.flatten(1))
+    # the label peaks lie at the finger contacts, so these are near them (4 cm spacing, sigma 2 cm)
+    assert (want - scenes.fingers).norm(dim=-1).max().item() < 0.03

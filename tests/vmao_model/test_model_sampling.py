@@ -246,3 +246,27 @@ def test_distinct_draws_keep_the_codes_pairs_apart_and_feasible():
     assert distinct_draws(ranked, feasible, xyz, 0.01).tolist() == [[0, 1], [6, 7], [4, 5]]
     feasible[2, 2] = False  # nothing feasible left 1 cm from the others for code 2: its best pair
     assert distinct_draws(ranked, feasible, xyz, 0.01).tolist() == [[0, 1], [6, 7], [0, 1]]
+
+
+def test_code_pool_keeps_the_codes_with_the_most_mass_inside_the_mask(tiny_config, scene):
+    """code_pool=3: 3k codes are drawn and the k whose maps put the most probability inside the mask
+    are kept, in draw order; code_pool=1 is the plain draw."""
+    xyz, rgb, mask = scene
+    torch.manual_seed(0)
+    model = ContactCVAE(tiny_config)
+    k = 4
+    idx, _ = sample_contact_tuples(model, xyz, rgb, mask, k=k, generator=torch.Generator().manual_seed(3),
+                                   code_pool=3)
+    z = model.sample_z(3 * k, torch.Generator().manual_seed(3))
+    model.eval()
+    with torch.no_grad():
+        logits = model(xyz.expand(3 * k, -1, -1), rgb.expand(3 * k, -1, -1), z=z).logits  # [3k, N, 2]
+    mass = (torch.sigmoid(logits) * mask.view(1, -1, 1)).sum((1, 2))
+    keep = sorted(sorted(range(3 * k), key=lambda c: -mass[c].item())[:k])
+    assert len(set(keep)) == k and keep != list(range(k))  # the pool changes which codes are used
+    logits[:, ~mask] = float("-inf")
+    assert torch.equal(idx, logits.argmax(1)[keep])
+    plain, _ = sample_contact_tuples(model, xyz, rgb, mask, k=k, generator=torch.Generator().manual_seed(3))
+    assert torch.equal(plain, logits.argmax(1)[:k])
+    with pytest.raises(ValueError, match="code_pool"):
+        sample_contact_tuples(model, xyz, rgb, mask, k=k, code_pool=0)

@@ -9,6 +9,7 @@ located there.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import subprocess
@@ -361,3 +362,25 @@ def test_cli_train_json(dataset, tmp_path, tiny_config):
     refused = CliRunner().invoke(app, ["train", "--dataset", str(dataset), "--out", str(tmp_path / "x"), "--json"])
     assert refused.exit_code == 2 and "not a frozen version" in refused.stderr
     assert len(refused.stderr.strip().splitlines()) == 1 and refused.stdout == ""
+
+
+def test_a_checkpoint_from_before_the_latent_options_loads_as_it_was_trained(dataset, tmp_path, tiny_config):
+    """A checkpoint whose stored model config predates free_bits, latent_inject, xyz_features and
+    contact_centroids is read with the values it was trained with, not today's defaults."""
+    from vmao_model.checkpoint import LEGACY_MODEL_CONFIG
+
+    legacy = dataclasses.replace(tiny_config, **LEGACY_MODEL_CONFIG)
+    r = train(config(dataset, tmp_path / "old", legacy, steps=2, rerun=False))
+    payload = torch.load(r.last, weights_only=True)
+    for key in LEGACY_MODEL_CONFIG:
+        del payload["model_config"][key]
+        del payload["train_config"]["model_config"][key]
+    torch.save(payload, tmp_path / "old.pt")
+    old = load_checkpoint(tmp_path / "old.pt")
+    assert old.model_config == legacy
+    model, same = load_model(tmp_path / "old.pt"), load_model(r.last)
+    rec = make_record(0)
+    xyz, rgb = torch.as_tensor(rec.scan_xyz[0])[None], torch.as_tensor(rec.scan_rgb[0], dtype=torch.float32)[None] / 255
+    z = torch.zeros(1, legacy.latent_dim)
+    with torch.no_grad():
+        assert torch.equal(model(xyz, rgb, z=z).logits, same(xyz, rgb, z=z).logits)
