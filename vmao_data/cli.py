@@ -459,7 +459,9 @@ def train_cmd(
                                         help="Allow a plain path or branch (not a tag): the run is not reproducible."),
     rrd: Optional[Path] = typer.Option(None, help="Rerun recording (default OUT/train.rrd)."),
     no_rrd: bool = typer.Option(False, "--no-rrd", help="Write no Rerun recording."),
-    model_config: Optional[Path] = typer.Option(None, help="JSON file of ModelConfig fields (default: the paper's)."),
+    model_config: Optional[Path] = typer.Option(None, help="JSON file of ModelConfig fields (default: ModelConfig's; the paper's network read "
+                                             "literally: {\"xyz_features\": false, \"contact_centroids\": false, "
+                                             "\"latent_inject\": \"coarsest\", \"free_bits\": 0})."),
     rollout_every: int = typer.Option(0, help="Steps between closed-loop rollouts of the checkpoint (and at the "
                                               "end); 0: none."),
     rollout_episodes: int = typer.Option(2, help="Held-out scenes (episodes) per rollout."),
