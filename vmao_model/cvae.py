@@ -225,7 +225,7 @@ class ContactDecoder(nn.Module):
             if z is None or z.shape != (top.shape[0], self.latent_dim):
                 raise ValueError(f"decoder needs z of shape {(top.shape[0], self.latent_dim)}, "
                                  f"got {None if z is None else tuple(z.shape)}")
-            top = torch.cat([top, z.unsqueeze(1).expand(-1, top.shape[1], -1)], dim=-1)
+            top = _with_z(top, z)
         x = top
         for i, up in enumerate(self.ups):
             src, dst = levels[L - i], levels[L - i - 1]
