@@ -83,7 +83,11 @@ RUN_FILES = ("split.json", "metrics.json", "manifest.json", "train.rrd", LAST, "
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """One training run. ``sigma`` (m) is the width of the Gaussian contact labels; ``rrd`` None
-    means ``out/train.rrd``; ``log_scenes`` validation scenes get ``log_codes`` decoded maps each."""
+    means ``out/train.rrd``; ``log_scenes`` validation scenes get ``log_codes`` decoded maps each
+    (the z-sweep: the prior mean, then fixed prior draws). Eight codes: on a two-mode scan (paper-small's
+    pliers_b parallel checkpoint at 111829c, 8 validation scans) four codes put finger 1's argmax on one
+    handle alone in 5 of the 8 scans, so the sweep and ``val/z_spread_m`` showed one mode where the
+    model had two; eight codes reached both handles in all 8."""
 
     dataset: str
     out: Path
@@ -102,7 +106,7 @@ class TrainConfig:
     rerun: bool = True
     rrd: Path | None = None
     log_scenes: int = 2
-    log_codes: int = 4
+    log_codes: int = 8
     model_config: ModelConfig = ModelConfig()
     cache_geometry: bool = True  # False: FPS and ball queries in every step (same results, slower)
     # "bfloat16": forward under torch.autocast (matmuls in bfloat16, float32 weights, loss and
