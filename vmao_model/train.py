@@ -86,7 +86,7 @@ class TrainConfig:
     means ``out/train.rrd``; ``log_scenes`` validation scenes get ``log_codes`` decoded maps each
     (the z-sweep: the prior mean, then fixed prior draws). Eight codes: on a two-mode scan (paper-small's
     pliers_b parallel checkpoint at 111829c, 8 validation scans) four codes put finger 1's argmax on one
-    handle alone in 5 of the 8 scans, so the sweep and ``val/z_spread_m`` showed one mode where the
+    handle alone in 6 of the 8 scans, so the sweep and ``val/z_spread_m`` showed one mode where the
     model had two; eight codes reached both handles in all 8."""
 
     dataset: str
