@@ -10,12 +10,20 @@ measured in the same process:
   (FPS and ball queries with the PyTorch kernels inside every step, textbook gather-then-MLP
   layers: :func:`vmao_model.cvae.use_reference_layers`); ``ratio`` = ours / reference (a speed-up).
 - ``train_samples_per_s_bfloat16``: ours with the forward pass under bfloat16 autocast (the opt-in
-  ``TrainConfig(precision="bfloat16")``), against the same float32 reference.
+  ``TrainConfig(precision="bfloat16")``), against the same float32 reference. Only where bfloat16
+  matmuls are at least ``BF16_MIN_SHARE`` as fast as float32 ones on a small probe
+  (``matmul_flops_per_s_bfloat16/.../N256`` records the probe either way): a CPU without native
+  bfloat16 (this 2-core AVX2 machine: ~1 GFLOP/s, a 4096 x 4096 product takes minutes) would spend
+  most of an hour on rows that only say "do not use bfloat16 here".
 - ``flops_share_of_matmul``: floating-point operations of one training step (counted by
   ``torch.utils.flop_counter.FlopCounterMode``; matmuls only, as that counter does) per second of
   the step, as a share of what ``torch.matmul`` reaches on 4096 x 4096 float32 matrices in the same
   run. ``details.reference_flops_share`` counts the reference implementation's operations over our
   time instead (the work of the textbook layers, done in our time).
+- ``matmul_floor_samples_per_s``: samples/s of a step that did nothing but its matrix products,
+  each timed alone on its shape (:func:`matmul_floor_s`): the ceiling of any fusion of the other
+  operations with these matmul kernels; its ``floor_flops_per_s`` says how fast the step's skinny
+  products run against the 4096-square ``torch.matmul``.
 - ``layer_ms/...``: forward + backward of each layer on its recorded inputs
   (:mod:`benchmarks.model_layers`), ours against the reference layers; ``geometry_ms``: FPS, ball
   queries and k-NN of a batch, ours (numba, CPU) against the PyTorch kernels.
@@ -59,6 +67,8 @@ CUDA_BATCHES = (8, 32)
 MEMORY_BATCHES = (8, 16)
 WARMUP, REPEATS, TRAIN_STEPS = 1, 3, 3
 MATMUL_N = 4096
+BF16_PROBE_N = 256  # the bfloat16 probe: 34 MFLOP, well under a second even at ~1 GFLOP/s
+BF16_MIN_SHARE = 0.25  # bfloat16 rows only where its matmul reaches this share of float32's
 MODELS = (ContactCVAE, Top1Baseline)
 
 
@@ -113,6 +123,19 @@ def matmul_flops(device: str, n: int = MATMUL_N, dtype=torch.float32) -> float:
     return 2 * n**3 / median_seconds(lambda: torch.matmul(a, b), device, repeats=5)
 
 
+def bf16_probe(device: str, info: dict) -> tuple[Result, bool]:
+    """bfloat16 against float32 matmul FLOP/s on ``BF16_PROBE_N`` matrices: the row, and whether
+    bfloat16 is fast enough here for its training rows to be worth measuring."""
+    bf16, f32 = (matmul_flops(device, BF16_PROBE_N, dtype) for dtype in (torch.bfloat16, torch.float32))
+    useful = bf16 >= BF16_MIN_SHARE * f32
+    what = (f"torch.matmul, two {BF16_PROBE_N} x {BF16_PROBE_N} bfloat16 matrices; reference: float32, same size. "
+            + ("bfloat16 training rows measured" if useful else
+               f"bfloat16 training rows not measured: under {BF16_MIN_SHARE:.0%} of float32 (no native bfloat16 "
+               "on this device; TrainConfig(precision='bfloat16') would be slower than float32 here)"))
+    return Result(f"model_train/matmul_flops_per_s_bfloat16/{device}/N{BF16_PROBE_N}", bf16, "FLOP/s", reference=f32,
+                  details=dict(info, what=what, bfloat16_rows=useful, load=_load())), useful
+
+
 @torch.no_grad()
 def ball_query_sort_reference(radius: float, nsample: int, xyz: torch.Tensor, new_xyz: torch.Tensor) -> torch.Tensor:
     """The common pure-PyTorch ball query: full distance matrix, full sort. ``[B, S, nsample]``."""
@@ -162,6 +185,28 @@ def step_flops(model, xyz, rgb, labels) -> int:
         model.loss(model(xyz, rgb, labels, geometry=geometry), labels).total.backward()
     model.zero_grad(set_to_none=True)
     return counter.get_total_flops()
+
+
+def matmul_floor_s(model, xyz, rgb, labels, device: str) -> tuple[float, int]:
+    """(seconds, count) of one training step's matrix products alone: every ``aten::mm`` / ``addmm``
+    of a forward + backward (shapes recorded by ``torch.profiler``) timed by itself on fresh
+    contiguous operands of its shape, median of 3. What the step would take if everything but the
+    products were free -- the bound no fusion of the other operations can beat."""
+    from torch.profiler import ProfilerActivity, profile
+
+    geometry = compute_geometry(xyz, model.cfg)
+    with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
+        model.loss(model(xyz, rgb, labels, geometry=geometry), labels).total.backward()
+    model.zero_grad(set_to_none=True)
+    # operands: mm (a, b); addmm (bias, a, b, beta, alpha)
+    shapes = [e.input_shapes[1:3] if e.name == "aten::addmm" else e.input_shapes[:2]
+              for e in prof.events() if e.name in ("aten::mm", "aten::addmm")]
+    g = torch.Generator().manual_seed(0)
+    total = 0.0
+    for shape in shapes:
+        x, y = (torch.randn(*dims, generator=g).to(device) for dims in shape)
+        total += median_seconds(lambda: torch.mm(x, y), device)
+    return total, len(shapes)
 
 
 def _vm_hwm_gib() -> float:
@@ -227,6 +272,7 @@ def train_rows(device: str, batches, info: dict, matmul: float, matmul_bf16: flo
                                  device, repeats=TRAIN_STEPS)
             flops = step_flops(make_model(model_cls, cfg, device), xyz, rgb, labels)
             ref_flops = step_flops(make_model(model_cls, cfg, device, True), xyz, rgb, labels)
+            floor, products = matmul_floor_s(make_model(model_cls, cfg, device), xyz, rgb, labels, device)
             details = dict(info, batch=batch, steps=TRAIN_STEPS, warmup=WARMUP, load=load,
                            step_s=ours, reference_step_s=ref, step_cpu_s=ours_cpu, reference_step_cpu_s=ref_cpu,
                            flops_per_step=flops,
@@ -237,6 +283,12 @@ def train_rows(device: str, batches, info: dict, matmul: float, matmul_bf16: flo
             name = model_cls.__name__
             rows.append(Result(f"model_train/{name}/train_samples_per_s/{tag}", batch / ours, "samples/s",
                                reference=batch / ref, ratio=ref / ours, details=details))
+            rows.append(Result(f"model_train/{name}/matmul_floor_samples_per_s/{tag}", batch / floor, "samples/s",
+                               details=dict(details, matmul_floor_step_s=floor, products=products,
+                                            floor_flops_per_s=flops / floor, what=(
+                                                "samples/s if the step took only its matrix products, each "
+                                                "timed alone (matmul_floor_s): an upper bound for this network "
+                                                "with these kernels"))))
             rows.append(Result(f"model_train/{name}/flops_share_of_matmul/{tag}", flops / ours / matmul, "fraction",
                                details=dict(details, achieved_flops_per_s=flops / ours,
                                             reference_flops_share=ref_flops / ours / matmul)))
@@ -353,10 +405,11 @@ def bench_device(device: str, batches) -> list[Result]:
     if device == "cuda":
         info["gpu"] = torch.cuda.get_device_name()
     matmul = matmul_flops(device)
-    matmul_bf16 = matmul_flops(device, dtype=torch.bfloat16)
+    probe, bf16_useful = bf16_probe(device, info)
+    matmul_bf16 = matmul_flops(device, dtype=torch.bfloat16) if bf16_useful else None
     rows = [Result(f"model_train/matmul_flops_per_s/{device}/N{MATMUL_N}", matmul, "FLOP/s",
                    details=dict(info, what=f"torch.matmul, two {MATMUL_N} x {MATMUL_N} float32 matrices",
-                                load=_load(), bfloat16_flops_per_s=matmul_bf16))]
+                                load=_load(), bfloat16_flops_per_s=matmul_bf16)), probe]
     rows += train_rows(device, batches, info, matmul, matmul_bf16)
     rows += layer_rows(device, batches[0], info)
     rows += inference_rows(device, info)
