@@ -145,6 +145,22 @@ def test_an_estimating_perception_is_asked_at_phase_boundaries_only(pliers):
                                                                       axis=1), atol=1e-12)
 
 
+def test_a_group_plans_again_on_an_estimate_taken_after_the_reposition(catalog_assets):
+    """pliers_b / Panda, seed 1, sequential: the second group finds no usable grasp at the lift's
+    height, the first arm raises the pliers 10 cm, and the second group plans again on an estimate
+    taken once the raise is over, not on the one from before it (its hand went for the pliers where
+    they had been: pliers_b sequential runs 6 and 26 of the paper-small evaluation)."""
+    scene = build_scene(SceneConfig(asset="pliers_b", assets_dir=catalog_assets, robot="panda", seed=1))
+    out = run_episode(scene, demo_contacts(scene, 1, "sequential"), EpisodeConfig(order="sequential", seed=1),
+                      perception=Offset([0.0, 0.0, 0.0]))
+    assert out.success, (out.cause, out.detail)
+    events = [(t, phase) for t, phase, _ in out.events]
+    raised = next(i for i, (_, phase) in enumerate(events) if phase == "raise")
+    assert events[raised + 1][1] == "hold" and events[raised + 2][1] == "transit"
+    planned_on = max(t for t, _, _, _ in out.perceptions if t <= events[raised + 2][0])
+    assert planned_on >= events[raised + 1][0]
+
+
 def test_a_failing_perception_ends_the_episode_as_perception_failed(pliers):
     from vmao_data.control import EpisodeFailure
 

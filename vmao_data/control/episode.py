@@ -164,6 +164,8 @@ def grasp_with_repositioning(sim: EpisodeSim, group: list[int], contacts: list[C
             raise_held(sim, RAISE_HEIGHT)
         elif step is not None:
             lower_held(sim, step, start=lifted)
+        if step is not None:  # plan on the object where the reposition left it, not where it began
+            sim.perceive("replan")
         try:
             execute_grasps(sim, group, contacts, upcoming=later)
             return

@@ -4,8 +4,9 @@ Paper 3.3: contact tuple -> grasp poses around the closing axis (``grasp``) -> I
 joint path (RRT-Connect) to the pre-grasp pose. Per arm, each grasp pose with its IK solutions
 that are free of the table, the object and the arms where they stand is an *option*. Options of
 different arms must also be *compatible*: clear of each other on the way in (pre-grasp, half way,
-grasp — the group approaches together) and at the goal, where OCAO takes every hand with its part
-(the goal's part pose times the grasp in the part's frame). The group's options are chosen
+grasp — the group approaches together) and on OCAO's move, which takes every hand with its part to
+the goal (the goal's part pose times the grasp in the part's frame), along the joint paths the
+arms will follow there (``move_path``). The group's options are chosen
 jointly (best total score among compatible ones), looking ahead to the arms that grasp later
 (sequential order): a first grasp that leaves the next arm no compatible option is taken only
 when nothing else is. Everything is planned before anything moves.
@@ -33,7 +34,7 @@ from vmao_data.control.config import EpisodeFailure
 from vmao_data.control.grasp import ContactTuple, grasp_candidates, pregrasp, rank_candidates
 from vmao_data.control.kinematics import LIMIT_ZONE, ik_path, solve_ik
 from vmao_data.control.linalg import interpolate_pose, inv_pose, matmul, norm, pose
-from vmao_data.control.moving import intermediate_lift
+from vmao_data.control.moving import intermediate_lift, move_postures, move_transforms, path_points
 from vmao_data.control.planning import rrt_connect, shortcut
 from vmao_data.control.sim import EpisodeSim
 
@@ -55,6 +56,10 @@ PATH_RESIDUAL = 0.01
 # (``grasp.APPROACH_STEP``) tries again with the approaches turned this much (rad) about the
 # closing axis added; 0: no second try.
 REFINE_OFFSET = math.pi / 12
+# Two arms' joint paths on the OCAO move (``GraspPlanner.move_path``) are checked against each other
+# wherever either arm has moved this much (rad, any joint) since the last check, and at the goal
+# (the resolution of ``planning.segment_free``'s checks of the transit paths).
+MOVE_RESOLUTION = 0.05
 
 
 @dataclasses.dataclass(eq=False)  # options are compared by identity (they hold arrays)
@@ -69,7 +74,8 @@ class GraspOption:
     q_grasp: np.ndarray  # [7]
     q_final: np.ndarray | None  # [7] IK at the goal (the part at its goal pose), None if unreachable
     grip: np.ndarray  # [G] gripper ctrl for the approach
-    held: bool = False  # an arm that holds its part already (only its goal pose is checked)
+    held: bool = False  # an arm that holds its part already (no approach to check; its move starts where it is)
+    move: np.ndarray | None = None  # [M, 7] its joint path on the OCAO move, once computed (``move_path``)
 
 
 @dataclasses.dataclass
@@ -100,6 +106,7 @@ class GraspPlanner:
         mujoco.mj_kinematics(sim.m, self.kd)
         self.hand_geoms = [hand_geoms(sim.m, a) for a in sim.arms]
         self._failed = False
+        self._motions: list[dict[str, np.ndarray]] | None = None  # the OCAO move's part motions (``move_path``)
 
     # --- collision checks ---------------------------------------------------------------------
     def _place(self, arms_at: dict[int, np.ndarray], grips: dict[int, np.ndarray]) -> None:
@@ -174,22 +181,52 @@ class GraspPlanner:
 
     def compatible(self, x: GraspOption, y: GraspOption) -> bool:
         """Two options of different arms clear each other approaching together (unless one arm holds
-        its part already: where it is now, the static checks saw) and their hands at the goal."""
+        its part already: where it is now, the static checks saw) and on the move to the goal."""
         if not (x.held or y.held):
             for s in (0.0, 0.5, 1.0):
                 qx = (1 - s) * x.q_pre + s * x.q_grasp
                 qy = (1 - s) * y.q_pre + s * y.q_grasp
                 if self._pair_hit(x.arm, qx, x.grip, y.arm, qy, y.grip, holding=s == 1.0):
                     return False
-        if x.q_final is not None and y.q_final is not None:  # the arms follow these postures (moving)
-            # half way and at the goal: the move takes the arms from their grasps to their goal
-            # postures together (in joint space roughly the straight line between them)
-            for s in (0.5, 1.0):
-                qx = (1 - s) * x.q_grasp + s * x.q_final
-                qy = (1 - s) * y.q_grasp + s * y.q_final
-                if self._pair_hit(x.arm, qx, x.grip, y.arm, qy, y.grip, holding=True):
+        if x.q_final is not None and y.q_final is not None:
+            # The move, on the joint paths the arms will track (``move_path``) at matching times, not
+            # on the straight joint line from grasp to goal posture: ik_path resolves each arm's
+            # redundancy along its hand's OCAO path and the OSC holds the arm on it (pliers_b,
+            # paper-small, sequential run 26: an arm 0.38 rad off the line, the pair 6 mm apart on
+            # the path where the line kept 2 cm; the planner's path is the executed one within 0.03 rad).
+            px, py = self.move_path(x), self.move_path(y)
+            at, last = [len(px) - 1], 0  # the goal first: where most pairs that meet do
+            for i in range(1, len(px) - 1):
+                if max(np.abs(px[i] - px[last]).max(), np.abs(py[i] - py[last]).max()) >= MOVE_RESOLUTION:
+                    at.append(i)
+                    last = i
+            for i in at:
+                if self._pair_hit(x.arm, px[i], x.grip, y.arm, py[i], y.grip, holding=True):
                     return False
         return True
+
+    def move_path(self, o: GraspOption) -> np.ndarray:
+        """[M, 7] the joint path arm ``o.arm`` will follow on the OCAO move that takes every part to
+        its goal, at the move's ``moving.path_points``: what ``moving.follow_targets`` solves and
+        holds the arm on (``kinematics.ik_path`` on the hand's OCAO targets, from the grasp towards
+        the postures from ``q_grasp`` to ``q_final``), on the move's timeline (``moving.move_transforms``)
+        from the object as planned on, so two arms' paths match index by index. An arm holding its
+        part already starts from where it is and its commanded target (``sim.targets``)."""
+        sim = self.sim
+        if o.move is None:
+            if self._motions is None:
+                lift = 0.0 if self.predicted or not sim.part_on_table(0) else sim.cfg.lift_height
+                self._motions = move_transforms(sim, self.kd, set(range(len(sim.scene.part_names))), lift)[0]
+            n = len(self._motions)
+            at = path_points(n)
+            hand = sim.targets[o.arm] if o.held else o.T
+            names = sim.scene.part_names
+            targets = np.stack([matmul(self._motions[i].get(names[o.part], self._motions[i][names[0]]), hand)
+                                for i in at])
+            sim.scratch.qpos[:] = self.base
+            o.move = ik_path(sim.m, sim.scratch, sim.arms[o.arm], targets, o.q_grasp,
+                             move_postures(o.q_grasp, o.q_final, n)[at])[0]
+        return o.move
 
     # --- options ------------------------------------------------------------------------------
     def options(self, k: int, contact: ContactTuple, blocked: dict[str, int],

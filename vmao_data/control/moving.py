@@ -85,26 +85,10 @@ def move_to_goal(sim: EpisodeSim, lift_height: float | None = None, phase: str =
     group in sequential order lifts its part towards the goal; the next group grasps what hangs
     from it)."""
     sim.perceive(phase if not lift_only else "lift")
-    scene, m, d, cfg = sim.scene, sim.m, sim.d, sim.cfg
-    seen = sim.seen  # the object as perceived at the start of the move
-    info = scene.asset
-    names = list(scene.part_names)
-    held_parts = set(sim.held.values())
+    m, d, cfg = sim.m, sim.d, sim.cfg
+    names = list(sim.scene.part_names)
     root = 0
-    poses = sim.perceived_part_poses()
-    goal = scene.goal
-    parent = {p["name"]: p["parent"] for p in info["parts"]}
-    axes, deltas = [], []
-    q_now = sim.perceived_joints()
-    for k, j in enumerate(info["joints"]):
-        child, par = names.index(j["part"]), names.index(parent[j["part"]])
-        if child in held_parts and par in held_parts:
-            jid = m.joint(j["mjcf"]).id
-            axes.append(JointAxis(parent[j["part"]], j["part"], j["type"], seen.xanchor[jid].copy(),
-                                  seen.xaxis[jid].copy()))
-            deltas.append(float(goal.joints[k] - q_now[k]))
-    root_now = poses[root]
-    root_goal = goal.part_poses[root] if root in held_parts else root_now
+    held_parts = set(sim.held.values())
     # Each gripper's reference is its commanded target, not its measured pose: under load an arm
     # holds its part a little below its target (the effort that carries the weight), and a move
     # that started from the measured pose would drop that effort at once — the part sags and
@@ -113,14 +97,13 @@ def move_to_goal(sim: EpisodeSim, lift_height: float | None = None, phase: str =
     sim.rewatch_slip()
     if lift_height is None:
         lift_height = cfg.lift_height if sim.part_on_table(root) else 0.0
-    lift = np.eye(4)
-    lift[2, 3] = lift_height if root in held_parts else 0.0
-    waypoints = [root_now, matmul(lift, root_now), matmul(lift, root_goal), root_goal]
+    lift = None
     if lift_only and root in held_parts and lift_height > 0:
+        root_now = sim.perceived_part_poses()[root]
         sim.lift_start = root_now.copy()
-        waypoints[1] = matmul(lift_motion(sim, lift_towards_goal(sim, root_now, lift_height), lift_height), root_now)
+        lift = lift_motion(sim, lift_towards_goal(sim, root_now, lift_height), lift_height)
+    motions, G_final = move_transforms(sim, sim.seen, held_parts, lift_height, lift_only, lift)
     # The goal must be reachable with the grasps held: IK for every gripper's final target.
-    G_final = part_transforms(names[root], root_now, root_goal, axes, deltas)
     for k, part in (() if lift_only else sim.held.items()):
         final = matmul(G_final.get(names[part], G_final[names[root]]), grip_now[k])
         sim.scratch.qpos[:] = d.qpos
@@ -128,11 +111,48 @@ def move_to_goal(sim: EpisodeSim, lift_height: float | None = None, phase: str =
                     restarts=cfg.ik_restarts, pos_tol=5e-3, rot_tol=5e-2) is None:
             raise EpisodeFailure("ik_failed", f"arm{k}: the goal of part {names[part]} is out of reach with its grasp")
     sim.mark("lift" if lift_only else phase, ",".join(f"arm{k}" for k in sim.held))
-    # The arms' nullspace postures go from where they are to the planned postures at the goal, the
-    # configurations whose clearance from each other the grasp planner checked.
+    # The arms' nullspace postures go from where they are to the planned postures at the goal; the
+    # grasp planner checked the arms' clearance on the joint paths towards them
+    # (``GraspPlanner.move_path``: ``move_transforms`` and ``follow_targets``'s ``ik_path``).
     start = {k: d.qpos[sim.arms[k].qpos].copy() for k in sim.held}
     planned = sim.lift_posture if lift_only else sim.final_posture if phase == "move" else {}  # corrections: hold
     end = {k: planned.get(k, start[k]) for k in sim.held}
+    total = len(motions)
+    targets = {k: np.stack([matmul(G.get(names[part], G[names[root]]), grip_now[k]) for G in motions])
+               for k, part in sim.held.items()}
+    postures = {k: move_postures(start[k], end[k], total) for k in sim.held}
+    follow_targets(sim, targets, postures)
+    sim.mark("hold")
+    sim.run_for(cfg.hold_seconds)
+
+
+def move_transforms(sim: EpisodeSim, seen, parts: set[int], lift_height: float, lift_only: bool = False,
+                    lift: np.ndarray | None = None) -> tuple[list[dict[str, np.ndarray]], dict[str, np.ndarray]]:
+    """OCAO's lift - move - lower path for the held ``parts``, from the object as ``seen`` (an
+    ``MjData``) has it: every part's world motion G_j (its target is G_j @ its pose now) per control
+    period, and at the goal. The root is lifted by ``lift_height`` when held, or moved by ``lift``
+    [4, 4] when given; ``lift_only``: the first leg alone. The move (``move_to_goal``) and the grasp
+    planner's check of it (``GraspPlanner.move_path``) share this timeline."""
+    scene, cfg, info = sim.scene, sim.cfg, sim.scene.asset
+    names = list(scene.part_names)
+    root = 0
+    poses = scene.part_poses(seen)
+    goal = scene.goal
+    parent = {p["name"]: p["parent"] for p in info["parts"]}
+    axes, deltas = [], []
+    q_now = scene.object_joints(seen)
+    for k, j in enumerate(info["joints"]):
+        child, par = names.index(j["part"]), names.index(parent[j["part"]])
+        if child in parts and par in parts:
+            jid = sim.m.joint(j["mjcf"]).id
+            axes.append(JointAxis(parent[j["part"]], j["part"], j["type"], seen.xanchor[jid].copy(),
+                                  seen.xaxis[jid].copy()))
+            deltas.append(float(goal.joints[k] - q_now[k]))
+    root_now = poses[root]
+    root_goal = goal.part_poses[root] if root in parts else root_now
+    up = np.eye(4)
+    up[2, 3] = lift_height if root in parts else 0.0
+    waypoints = [root_now, matmul(up if lift is None else lift, root_now), matmul(up, root_goal), root_goal]
     legs = []
     for leg in range(1 if lift_only else 3):
         A, B = waypoints[leg], waypoints[leg + 1]
@@ -141,22 +161,20 @@ def move_to_goal(sim: EpisodeSim, lift_height: float | None = None, phase: str =
         joint_span = max((abs(x) for x in deltas), default=0.0) if leg == 1 else 0.0
         seconds = max(dist / cfg.move_speed, max(ang, joint_span) / cfg.rot_speed, 0.2)
         legs.append((A, B, int(np.ceil(seconds / sim.dt))))
-    total = sum(n for _, _, n in legs)
-    targets = {k: np.empty((total, 4, 4)) for k in sim.held}
-    i = 0
+    motions = []
     for leg, (A, B, n) in enumerate(legs):
         for j in range(1, n + 1):
             s = j / n
             root_t = interpolate_pose(A, B, s)
             frac = (s if leg == 1 else 0.0) + (1.0 if leg == 2 else 0.0)
-            G = part_transforms(names[root], root_now, root_t, axes, [frac * x for x in deltas])
-            for k, part in sim.held.items():
-                targets[k][i] = matmul(G.get(names[part], G[names[root]]), grip_now[k])
-            i += 1
-    postures = {k: start[k] + np.linspace(1.0 / total, 1.0, total)[:, None] * (end[k] - start[k]) for k in sim.held}
-    follow_targets(sim, targets, postures)
-    sim.mark("hold")
-    sim.run_for(cfg.hold_seconds)
+            motions.append(part_transforms(names[root], root_now, root_t, axes, [frac * x for x in deltas]))
+    return motions, part_transforms(names[root], root_now, root_goal, axes, deltas)
+
+
+def move_postures(start: np.ndarray, end: np.ndarray, n: int) -> np.ndarray:
+    """[n, 7] an arm's planned postures over a move of n control periods: from where it starts to
+    its planned posture at the end, evenly."""
+    return start + np.linspace(1.0 / n, 1.0, n)[:, None] * (end - start)
 
 
 def lower_held(sim: EpisodeSim, fraction: float, start: np.ndarray | None = None) -> None:
@@ -218,12 +236,18 @@ PATH_STRIDE = 4  # control periods between the waypoints of a held arm's joint p
 PATH_KP_NULL = 100.0
 
 
+def path_points(n: int) -> np.ndarray:
+    """The control periods of an n-period move at which a held arm's joint path is solved: every
+    ``PATH_STRIDE``, and the last."""
+    return np.unique(np.append(np.arange(0, n, PATH_STRIDE), n - 1))
+
+
 def follow_targets(sim: EpisodeSim, targets: dict[int, np.ndarray], postures: dict[int, np.ndarray]) -> None:
     """Step the held arms along their grip-site targets [N, 4, 4] (one per control period), each
     arm's OSC nullspace posture on a joint path that reaches those targets (``kinematics.ik_path``,
     solved every ``PATH_STRIDE`` periods towards ``postures`` [N, 7] and clear of the joint limits)."""
     n = len(next(iter(targets.values())))
-    at = np.unique(np.append(np.arange(0, n, PATH_STRIDE), n - 1))
+    at = path_points(n)
     paths = {}
     for k, T in targets.items():
         sim.scratch.qpos[:] = sim.d.qpos

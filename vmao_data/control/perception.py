@@ -10,11 +10,11 @@ object qpos comes from a :class:`Perception`:
 - an estimating perception (the evaluation's scans + ICP, ``vmao_data.evaluate``): the object's qpos
   ``[7 + J]`` (root free joint, then the joints) is estimated at phase boundaries only —
   ``EpisodeSim.perceive(reason)`` before each group plans, before each move (after the grasp),
-  before a reposition (raise, lower) and before each corrective move — and, when the part an
-  approach grasps does not rest on the table (it hangs from a lifted part), as that approach
-  starts and, with a ``track_period``, every so many seconds of simulated time during it (a
-  rescan per control period was 2.6x slower). Between those, the controller works on the last
-  estimate.
+  before a reposition (raise, lower) and after it (the group plans again), before each corrective
+  move — and, when the part an approach grasps does not rest on the table (it hangs from a lifted
+  part), as that approach starts and, with a ``track_period``, every so many seconds of simulated
+  time during it (a rescan per control period was 2.6x slower). Between those, the controller
+  works on the last estimate.
 
 The failure monitor and the outcome (success, errors) always read the simulation: they measure.
 
