@@ -273,8 +273,13 @@ class _GroupSampler:
             return self._last[2]
         believed = {}
 
+        # the run's previous estimate initialises ICP beside its PCA starts (pose_estimation: the
+        # grippers' occlusion flips the PCA fits of a grasped plier)
+        prior = (None if not self.observations else
+                 dict(zip(self.scene.part_names, self.observations[-1].poses)))
+
         def estimate(camera_scan) -> np.ndarray:
-            est = np.stack([T for T in map(self.estimator.estimate(camera_scan, self.scene.asset).get,
+            est = np.stack([T for T in map(self.estimator.estimate(camera_scan, self.scene.asset, prior).get,
                                             self.scene.part_names)])
             q = self.geometry.qpos(est)
             # estimated: the poses of the kinematic model at the estimated qpos (what the controller

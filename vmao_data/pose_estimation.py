@@ -1,7 +1,8 @@
 """Part-level 6D pose estimation from a scan (paper 3.4 uses DenseFusion; here the interface and two
 estimators that need no training).
 
-``PoseEstimator.estimate(scan, asset) -> {part name: [4, 4] world pose of the part body frame}``
+``PoseEstimator.estimate(scan, asset, prior=None) -> {part name: [4, 4] world pose of the part body frame}``
+(``prior``: the previous estimate of the same object, same form, or None)
 
 - :class:`OracleEstimator`: the ground truth stored in the scan (ablations, data generation).
 - :class:`ICPEstimator`: model-based registration of the points the cameras saw on each part
@@ -17,6 +18,13 @@ estimators that need no training).
      so the children's observed points fit the kinematic model; the root candidate with the
      smallest total residual wins (the part labels break the whole-object symmetry);
   3. each part is refined once more by ICP from the articulated estimate.
+
+  With a ``prior`` (the run's previous estimate) its pose is one more candidate, refined by ICP
+  like the PCA ones and scored with them: where grippers cover half a plier, the PCA starts all
+  converged to poses turned by 180 degrees (residual ~6 mm) or nowhere near, and the best of them
+  was the flipped one, which sent the OCAO move half a turn the wrong way (paper-small pliers_b
+  parallel runs 13, 16, 38); refined from the estimate before the grasp, the true pose fit to 0.6
+  mm and wins on its score. A stale prior (the object moved) only adds a candidate that loses.
 
   Candidates are scored by the truncated mean point-to-mesh distance (exact, ray-casting) plus a
   small colour-disagreement term.
@@ -47,15 +55,15 @@ class PoseEstimationError(VmaoError):
 
 @runtime_checkable
 class PoseEstimator(Protocol):
-    def estimate(self, scan: Scan, asset: dict) -> dict[str, np.ndarray]:
-        """{part name: [4, 4] world pose of the part's body frame}."""
+    def estimate(self, scan: Scan, asset: dict, prior: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+        """{part name: [4, 4] world pose of the part's body frame}; ``prior``: the previous estimate."""
         ...
 
 
 class OracleEstimator:
     """The ground-truth part poses recorded in the scan."""
 
-    def estimate(self, scan: Scan, asset: dict) -> dict[str, np.ndarray]:
+    def estimate(self, scan: Scan, asset: dict, prior: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
         return {name: scan.part_poses[i].copy() for i, name in enumerate(scan.part_names)}
 
 
@@ -84,8 +92,11 @@ class ICPEstimator:
     def __init__(self, cfg: ICPConfig = ICPConfig()):
         self.cfg = cfg
 
-    def estimate(self, scan: Scan, asset: dict) -> dict[str, np.ndarray]:
+    def estimate(self, scan: Scan, asset: dict, prior: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+        """{part name: [4, 4] world pose}; ``prior`` (part name -> [4, 4], e.g. the previous estimate
+        of this object) adds its poses as initialisations beside the PCA ones (module docstring)."""
         names = scan.part_names
+        prior = prior or {}
         obs = [scan.xyz[(scan.part == i) & ~scan.from_mesh].astype(np.float64) for i in range(len(names))]
         rgb = [scan.rgb[(scan.part == i) & ~scan.from_mesh] for i in range(len(names))]
         root = names.index(asset["root"])
@@ -98,14 +109,14 @@ class ICPEstimator:
             missing = [n for n, s in zip(names, seen) if not s]
             if missing:
                 raise PoseEstimationError(f"parts {missing}: too few observed points (need {self.cfg.min_points})")
-            return {n: self._best_candidate(obs[i], rgb[i], models[i])[0] for i, n in enumerate(names)}
+            return {n: self._best_candidate(obs[i], rgb[i], models[i], prior.get(n))[0] for i, n in enumerate(names)}
 
         from vmao_data.scene import ObjectKinematics
 
         kin = ObjectKinematics.from_asset(asset)
         score = lambda i, pose: self._score(obs[i], rgb[i], models[i], pose) if seen[i] else 0.0  # noqa: E731
         best, best_total = None, math.inf
-        for root_pose in self._candidates(obs[root], models[root]):
+        for root_pose in self._candidates(obs[root], models[root], prior.get(names[root])):
             joints, poses = self._search_joints(kin, asset, root_pose, score)
             total = sum(score(i, poses[i]) for i in range(len(names)))
             if total < best_total:
@@ -122,12 +133,14 @@ class ICPEstimator:
 
     # -- steps ---------------------------------------------------------------------------------
 
-    def _candidates(self, obs: np.ndarray, model: "PartModel") -> list[np.ndarray]:
-        """[4, 4] part poses: the four PCA initialisations, each refined by ICP."""
-        return [self._icp(obs, model, T, self.cfg.distances) for T in _pca_candidates(obs, model.xyz)]
+    def _candidates(self, obs: np.ndarray, model: "PartModel", prior: np.ndarray | None = None) -> list[np.ndarray]:
+        """[4, 4] part poses: the four PCA initialisations and the ``prior`` pose (if any), each
+        refined by ICP."""
+        starts = _pca_candidates(obs, model.xyz) + ([] if prior is None else [invert(prior)])
+        return [self._icp(obs, model, T, self.cfg.distances) for T in starts]
 
-    def _best_candidate(self, obs, rgb, model) -> tuple[np.ndarray, float]:
-        scored = [(P, self._score(obs, rgb, model, P)) for P in self._candidates(obs, model)]
+    def _best_candidate(self, obs, rgb, model, prior=None) -> tuple[np.ndarray, float]:
+        scored = [(P, self._score(obs, rgb, model, P)) for P in self._candidates(obs, model, prior)]
         return min(scored, key=lambda x: x[1])
 
     def _search_joints(self, kin, asset: dict, root_pose: np.ndarray, score) -> tuple[np.ndarray, np.ndarray]:

@@ -114,3 +114,26 @@ def test_icp_gives_the_same_bits_for_the_same_scan(laptop):
     np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-12)
     a, b = (np.stack(list(est.estimate(scan, scene.asset).values())) for _ in range(2))
     assert a.tobytes() == b.tobytes()
+
+
+def test_a_prior_is_one_more_icp_start_and_a_wrong_one_loses(laptop):
+    """``prior``: the previous estimate starts one more ICP beside the four PCA starts. From the truth it
+    converges on the truth; a prior turned by 180 degrees (stale, or itself wrong) is scored with the
+    others and loses, so the estimate stays as good as without a prior."""
+    scene, scan = laptop
+    est = ICPEstimator()
+    truth = OracleEstimator().estimate(scan, scene.asset)
+    root = scene.asset["root"]
+    i = scan.part_names.index(root)
+    obs = scan.xyz[(scan.part == i) & ~scan.from_mesh].astype(np.float64)
+    from vmao_data.pose_estimation import PartModel
+
+    model = PartModel.load(scene.asset, root, est.cfg.model_points, seed=i)
+    assert len(est._candidates(obs, model)) == 4
+    with_prior = est._candidates(obs, model, truth[root])
+    assert len(with_prior) == 5
+    assert pose_errors({root: with_prior[-1]}, {root: truth[root]})[root]["rotation_deg"] < 2
+    flipped = {n: T @ rot_z(180) for n, T in truth.items()}
+    errors = pose_errors(est.estimate(scan, scene.asset, prior=flipped), truth)
+    for name, e in errors.items():
+        assert e["rotation_deg"] < 10 and e["translation_m"] < 0.01, (name, e)
