@@ -290,7 +290,7 @@ def test_a_scan_icp_cannot_fit_ends_the_run_as_perception_failed(catalog_assets,
     """No crash and no truth instead: the run is recorded with cause perception_failed."""
     from vmao_data.pose_estimation import ICPEstimator, PoseEstimationError
 
-    def blind(self, scan, asset):
+    def blind(self, scan, asset, prior=None):
         raise PoseEstimationError("root part 'link_0': only 3 observed points in the scan (need 20)")
 
     monkeypatch.setattr(ICPEstimator, "estimate", blind)
