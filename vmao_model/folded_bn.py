@@ -16,15 +16,6 @@ import torch
 from torch import nn
 
 
-def linear_t(x: torch.Tensor, linear: nn.Linear) -> torch.Tensor:
-    """``linear(x)`` for ``x [R, C_in]`` as ``x @ W^T`` with ``W^T`` copied contiguous first: MKL's
-    product with the transposed *view* ``F.linear`` passes was up to ~1.8x slower here on the
-    network's skinny shapes (``[16384, 128] x [128, 128]``: 7.5 against 4.1 ms), and the copy of a
-    weight is a few KB. Same values and gradients."""
-    z = x @ linear.weight.t().contiguous()
-    return z if linear.bias is None else z + linear.bias
-
-
 def linear_batchnorm(x: torch.Tensor, linear: nn.Linear, norm: nn.BatchNorm1d) -> torch.Tensor:
     """``norm(linear(x))`` for ``x [R, C_in]`` -> ``[R, C_out]``.
 
@@ -32,7 +23,7 @@ def linear_batchnorm(x: torch.Tensor, linear: nn.Linear, norm: nn.BatchNorm1d) -
     folds the running statistics into the weights: ``x (diag(s) W)^T + (b - mean s)`` with ``s =
     gamma / sqrt(var + eps)`` -- one addmm, no pass over the output to normalise it."""
     if norm.training or norm.running_mean is None:
-        return norm(linear_t(x, linear))
+        return norm(linear(x))
     s = norm.weight * torch.rsqrt(norm.running_var + norm.eps)
     shift = norm.bias - norm.running_mean * s
     if linear.bias is not None:

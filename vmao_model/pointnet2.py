@@ -33,7 +33,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from . import cpu_kernels
-from .folded_bn import grouped_batchnorm, linear_batchnorm, linear_t
+from .folded_bn import grouped_batchnorm, linear_batchnorm
 
 # Distances held at once by one chunk of a neighbour search (B * chunk * N), about 16 MB of
 # float32. Larger chunks are barely faster on CPU; this keeps N = 8192 comfortably small.
@@ -253,7 +253,7 @@ class SharedMLP(nn.Module):
             elif isinstance(norm, nn.BatchNorm1d):
                 z = linear_batchnorm(x, linear, norm)
             else:
-                z = linear_t(x, linear)
+                z = linear(x)
             if pooled:
                 z = neighbour_max(z, pool)
             # in place where z is a fresh tensor no backward needs (BatchNorm and Linear keep their

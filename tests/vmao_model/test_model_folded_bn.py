@@ -6,7 +6,7 @@ import pytest
 import torch
 from torch import nn
 
-from vmao_model.folded_bn import grouped_batchnorm, linear_batchnorm, linear_t
+from vmao_model.folded_bn import grouped_batchnorm, linear_batchnorm
 from vmao_model.pointnet2 import neighbour_max
 
 
@@ -35,22 +35,8 @@ def test_linear_batchnorm_is_batchnorm_of_linear_in_both_modes(bias):
         ref_params = [x, ref_lin.weight, ref_bn.weight, ref_bn.bias]
         for a, b in zip(torch.autograd.grad(z, params, g), torch.autograd.grad(ref, ref_params, g)):
             torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
-        # the product's rounding differs from F.linear's (linear_t), so the statistics agree to rounding
-        for name in ("running_mean", "running_var"):
-            torch.testing.assert_close(getattr(bn, name), getattr(ref_bn, name), rtol=1e-12, atol=1e-14)
-        assert torch.equal(bn.num_batches_tracked, ref_bn.num_batches_tracked)
-
-
-@pytest.mark.parametrize("bias", [False, True])
-def test_linear_t_is_the_linear_layer(bias):
-    lin = nn.Linear(7, 5, bias=bias).double()
-    x = torch.randn(40, 7, dtype=torch.float64, requires_grad=True)
-    g = torch.randn(40, 5, dtype=torch.float64)
-    ours, ref = linear_t(x, lin), lin(x)
-    torch.testing.assert_close(ours, ref, rtol=1e-12, atol=1e-12)
-    params = [x, *lin.parameters()]
-    for a, b in zip(torch.autograd.grad(ours, params, g), torch.autograd.grad(ref, params, g)):
-        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+        for name in ("running_mean", "running_var", "num_batches_tracked"):
+            assert torch.equal(getattr(bn, name), getattr(ref_bn, name))
 
 
 def test_grouped_batchnorm_is_batchnorm_of_the_gathered_rows():
