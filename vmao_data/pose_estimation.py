@@ -21,9 +21,9 @@ estimators that need no training).
 
   With a ``prior`` (the run's previous estimate) its pose is one more candidate, refined by ICP
   like the PCA ones and scored with them: where grippers cover half a plier, the PCA starts all
-  converged to poses turned by 180 degrees (residual ~6 mm) or nowhere near, and the best of them
+  converged to poses turned by 180 degrees (residual ~6 mm) or to a poor fit (12 mm), and the best of them
   was the flipped one, which sent the OCAO move half a turn the wrong way (paper-small pliers_b
-  parallel runs 13, 16, 38); refined from the estimate before the grasp, the true pose fit to 0.6
+  parallel runs 13, 16, 38); refined from the estimate before the grasp, the true pose fit to 0.6-0.8
   mm and wins on its score. A stale prior (the object moved) only adds a candidate that loses.
 
   Candidates are scored by the truncated mean point-to-mesh distance (exact, ray-casting) plus a
