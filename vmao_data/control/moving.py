@@ -6,8 +6,10 @@ table); the joints change during the middle leg. Grippers follow OCAO's targets,
 the perceived part poses, joint values and joint axes at the start of the move (``EpisodeSim.seen``,
 estimated afresh there: ``EpisodeSim.perceive``). Each holding arm's redundancy
 follows a joint path solved for those targets before the move starts (``follow_targets``), clear
-of its joint limits. Parts not yet grasped are left uncontrolled. Slip is measured within each
-move, from where it starts.
+of its joint limits, and its OSC is fed the targets' velocity (``target_twists``): damped towards
+rest, each hand trailed its moving target by 1-2 cm, each its own way, and the pinch between them
+gave. Parts not yet grasped are left uncontrolled. Slip is measured within each move, from where
+it starts.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import numpy as np
 
 from vmao_data.control.config import EpisodeFailure
 from vmao_data.control.kinematics import ik_path, site_pose, solve_ik
-from vmao_data.control.linalg import angle_between, axis_rotation, interpolate_pose, matmul, norm
+from vmao_data.control.linalg import angle_between, axis_rotation, interpolate_pose, matmul, matmul_t, norm, rotvec
 from vmao_data.control.ocao import JointAxis, part_transforms
 from vmao_data.control.sim import EpisodeSim
 
@@ -242,6 +244,18 @@ def path_points(n: int) -> np.ndarray:
     return np.unique(np.append(np.arange(0, n, PATH_STRIDE), n - 1))
 
 
+def target_twists(targets: np.ndarray, dt: float) -> np.ndarray:
+    """[N, 6] the velocity (linear, angular; world) at which a grip-site target moves along
+    ``targets`` [N, 4, 4] (one per control period of ``dt`` s), for OSC to follow it rather than
+    lag behind: each period's target reached from the previous one (the first from where the
+    sequence starts, at rest)."""
+    out = np.zeros((len(targets), 6))
+    for i in range(1, len(targets)):
+        out[i, :3] = (targets[i, :3, 3] - targets[i - 1, :3, 3]) / dt
+        out[i, 3:] = rotvec(matmul_t(targets[i, :3, :3], targets[i - 1, :3, :3])) / dt
+    return out
+
+
 def follow_targets(sim: EpisodeSim, targets: dict[int, np.ndarray], postures: dict[int, np.ndarray]) -> None:
     """Step the held arms along their grip-site targets [N, 4, 4] (one per control period), each
     arm's OSC nullspace posture on a joint path that reaches those targets (``kinematics.ik_path``,
@@ -253,12 +267,15 @@ def follow_targets(sim: EpisodeSim, targets: dict[int, np.ndarray], postures: di
         sim.scratch.qpos[:] = sim.d.qpos
         qs, _ = ik_path(sim.m, sim.scratch, sim.arms[k], T[at], sim.d.qpos[sim.arms[k].qpos], postures[k][at])
         paths[k] = np.stack([np.interp(np.arange(n), at, qs[:, j]) for j in range(qs.shape[1])], axis=1)
+    twists = {k: target_twists(T, sim.dt) for k, T in targets.items()}
     for k in targets:
         sim.posture_gain[k] = PATH_KP_NULL
     for i in range(n):
         for k in targets:
             sim.targets[k] = targets[k][i]
+            sim.target_twist[k] = twists[k][i]
             sim.posture[k] = paths[k][i]
         sim.step(1)
     for k in targets:
         sim.posture_gain[k] = None
+        sim.target_twist[k] = None

@@ -1,6 +1,6 @@
 """Operational Space Control (Khatib) of one arm's grip site, on a raw MuJoCo model.
 
-``tau = J^T Lambda (Kp e + Ki int(e) - Kd v) + bias + N^T tau_posture`` — the law robosuite's
+``tau = J^T Lambda (Kp e + Ki int(e) - Kd (v - v*)) + bias + N^T tau_posture`` — the law robosuite's
 OSC_POSE controller implements, plus an optional integral term: a held part's weight is not in the
 arm's bias forces, and without it the grip site sags under load (centimetres and degrees for a
 laptop), which the goal tolerances cannot absorb. The integral is bounded (anti-windup) and reset
@@ -61,11 +61,15 @@ class OperationalSpaceController:
         return np.ascontiguousarray(M_full[self._mass_index])
 
     def torques(self, d: mujoco.MjData, target: np.ndarray, q_posture: np.ndarray,
-                M_full: np.ndarray | None = None, dt: float = 0.0, kp_null: float | None = None) -> np.ndarray:
+                M_full: np.ndarray | None = None, dt: float = 0.0, kp_null: float | None = None,
+                target_twist: np.ndarray | None = None) -> np.ndarray:
         """Torques for the grip-site ``target`` [4, 4]; ``dt`` > 0 accumulates the integral term.
         ``M_full``: the dense mass matrix of ``d`` when the caller already has it (shared by arms).
         ``kp_null``: the posture gain, when not the configured one (a posture on a joint path that
-        reaches the target can be held stiffly: it does not pull against the task)."""
+        reaches the target can be held stiffly: it does not pull against the task).
+        ``target_twist`` [6]: the target's own velocity (linear, angular; world), damped towards
+        instead of rest: a target moving at v is otherwise followed ``kd v / kp`` behind (12 mm at
+        0.1 m/s), and each arm of a pair carrying one object lags its own way."""
         arm = self.arm
         mujoco.mj_jacSite(self.m, d, self._jacp, self._jacr, arm.site)
         J = self._J  # [6, 7]
@@ -77,7 +81,8 @@ class OperationalSpaceController:
         e = pose_error(target, site_pose(d, arm.site))
         if dt > 0.0:
             self.integral = np.clip(self.integral + e * dt, -self.limit, self.limit)
-        F = matmul(Lam, self.kp * e + self.ki * self.integral - self.kd * matmul(J, qd))
+        v = matmul(J, qd) if target_twist is None else matmul(J, qd) - target_twist
+        F = matmul(Lam, self.kp * e + self.ki * self.integral - self.kd * v)
         tau = t_matmul(J, F)
         # Posture in the nullspace of the task: N^T = I - J^T Jbar^T, Jbar = M^-1 J^T Lambda.
         Jbar = matmul(Minv_JT, Lam)  # [7, 6]

@@ -60,6 +60,9 @@ class EpisodeSim:
         self.targets = [site_pose(self.d, a.site) for a in self.arms]
         self.posture = [a.home.copy() for a in self.arms]
         self.posture_gain: list[float | None] = [None] * len(self.arms)  # None: OSCGains.kp_null
+        # The velocity [6] (linear, angular; world) of each arm's moving target, fed forward by OSC
+        # (``moving.follow_targets``); None: a target at rest.
+        self.target_twist: list[np.ndarray | None] = [None] * len(self.arms)
         # Transit along a planned joint path tracks the joints (the path is what was checked for
         # collisions); approach, grasp and object motion use OSC. None: OSC.
         self.joint_target: list[np.ndarray | None] = [None] * len(self.arms)
@@ -109,7 +112,8 @@ class EpisodeSim:
                 else:
                     d.ctrl[a.actuators] = self.osc[k].torques(d, self.targets[k], self.posture[k], M_full=self.M_full,
                                                               dt=self.dt if self.carrying[k] else 0.0,
-                                                              kp_null=self.posture_gain[k])
+                                                              kp_null=self.posture_gain[k],
+                                                              target_twist=self.target_twist[k])
                 d.ctrl[a.gripper_actuators] = self.grip[k]
             try:
                 mujoco.mj_step(m, d, nstep=cfg.control_every)
