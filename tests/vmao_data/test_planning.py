@@ -63,3 +63,54 @@ def test_weak_joints_move_slower(catalog_assets):
         scene = build_scene(SceneConfig(asset="pliers_a", assets_dir=Path(catalog_assets), robot=robot, seed=0))
         for arm in control_arms(scene):
             np.testing.assert_allclose(arm.speed_scale, expected)
+
+
+def test_path_clock_slows_down_as_the_arm_lags():
+    from vmao_data.control.sim import PATH_LAG_SLOW, PATH_LAG_STOP, path_rate
+
+    assert path_rate(0.0) == path_rate(PATH_LAG_SLOW) == 1.0
+    assert abs(path_rate((PATH_LAG_SLOW + PATH_LAG_STOP) / 2) - 0.5) < 1e-12
+    assert path_rate(PATH_LAG_STOP) == path_rate(1.0) == 0.0
+
+
+def _transit_lag(sim, k, times, qs):
+    """Largest joint distance of arm k from its path target while it follows ``(times, qs)``, and
+    its final distance from the path's end (rad)."""
+    a, lag, step = sim.arms[k], [0.0], sim.step
+
+    def recording_step(n=1):
+        step(n)
+        if sim.joint_target[k] is not None:
+            lag[0] = max(lag[0], float(np.abs(sim.joint_target[k] - sim.d.qpos[a.qpos]).max()))
+
+    sim.step = recording_step
+    sim.follow_joint_path(k, times, qs)
+    del sim.step
+    return lag[0], float(np.abs(sim.d.qpos[a.qpos] - qs[-1]).max())
+
+
+def test_a_path_too_fast_for_the_wrist_waits_for_it(catalog_assets, monkeypatch):
+    """Sawyer's wrist (9 N m) turned 1.5 rad at 4 rad/s cannot keep up: the path's clock waits, so the
+    arm stays within ``PATH_LAG_STOP`` (and a little overshoot) of its path and ends on it (within the
+    ~0.02 rad the OSC hold that follows leaves). With the clock never slowing (the code before the
+    wait; measured: 1.23 rad behind, 0.93 rad short of the end) the arm is handed to OSC far off the
+    planned posture."""
+    from vmao_data.control import EpisodeConfig
+    from vmao_data.control import sim as simmod
+    from vmao_data.control.sim import PATH_LAG_STOP, EpisodeSim
+    from vmao_data.scene import SceneConfig, build_scene
+
+    scene = build_scene(SceneConfig(asset="pliers_b", assets_dir=catalog_assets, robot="sawyer", seed=0))
+
+    def follow_fast():
+        sim = EpisodeSim(scene, EpisodeConfig(seed=0))
+        q0 = sim.d.qpos[sim.arms[0].qpos].copy()
+        q1 = q0 + np.r_[0, 0, 0, 0, 1.5, 0, 0]
+        return _transit_lag(sim, 0, np.array([0.0, 1.5 / 4.0]), np.stack([q0, q1]))
+
+    lag, end = follow_fast()
+    assert lag < PATH_LAG_STOP + 0.03, lag
+    assert end < 0.05, end
+    monkeypatch.setattr(simmod, "path_rate", lambda lag: 1.0)
+    unpaced, short = follow_fast()
+    assert unpaced > 3 * PATH_LAG_STOP and short > 0.5, (unpaced, short)

@@ -139,10 +139,28 @@ class EpisodeSim:
             self.run_for(0.05)
 
     def follow_joint_path(self, k: int, times: np.ndarray, qs: np.ndarray) -> None:
-        """Track arm k's timed joint path [T, 7] (position and velocity), then hold its end with OSC."""
-        for i in range(int(np.ceil(times[-1] / self.dt)) + 1):
-            self.joint_target[k], self.joint_velocity[k] = _interp_path(times, qs, i * self.dt)
+        """Track arm k's timed joint path [T, 7] (position and velocity), then hold its end with OSC.
+
+        The path's clock slows down while the arm lags behind it (:func:`path_rate`): a joint at its
+        torque limit -- a Sawyer wrist carrying the hand through a fast corner -- would otherwise fall
+        up to 0.4 rad behind and cut across space the planner never checked. Clock time lost
+        waiting is bounded (``PATH_WAIT_SECONDS`` past the path's duration, then the end is
+        commanded, as without the wait); while the arm keeps up the clock is the plain ``i dt``."""
+        arm = self.arms[k]
+        end = times[-1]
+        waited, i = 0.0, 0  # clock time the path has been held back, control periods so far
+        while True:
+            t = i * self.dt - waited
+            if t >= end or waited > end + PATH_WAIT_SECONDS:
+                break
+            q, qd = _interp_path(times, qs, t)
+            rate = 1.0 if i == 0 else path_rate(float(np.abs(self.joint_target[k] - self.d.qpos[arm.qpos]).max()))
+            self.joint_target[k], self.joint_velocity[k] = q, qd * rate
             self.step(1)
+            waited += (1.0 - rate) * self.dt
+            i += 1
+        self.joint_target[k], self.joint_velocity[k] = _interp_path(times, qs, end)
+        self.step(1)
         self.joint_velocity[k] = None
         self.run_for(0.3)
         self.joint_target[k] = None
@@ -284,6 +302,18 @@ def timed_path(path: list[np.ndarray], speed: float | np.ndarray) -> tuple[np.nd
     qs = np.asarray(path)
     seg = (np.abs(np.diff(qs, axis=0)) / speed).max(axis=1) if len(qs) > 1 else np.zeros(0)
     return np.concatenate([[0.0], np.cumsum(np.maximum(seg, 1e-3))]), qs
+
+
+# Lag (the largest joint's distance from its path target, rad) at which the path clock starts to
+# slow down, and at which it stops; tracking a 1 rad/s path lags ~0.02-0.05 rad on a free arm.
+PATH_LAG_SLOW, PATH_LAG_STOP = 0.08, 0.15
+PATH_WAIT_SECONDS = 2.0  # most clock time a path is held back past its duration
+
+
+def path_rate(lag: float) -> float:
+    """Speed of a joint path's clock, in [0, 1], for an arm ``lag`` rad behind its target: 1 up to
+    ``PATH_LAG_SLOW``, falling linearly to 0 at ``PATH_LAG_STOP`` (the target waits for the arm)."""
+    return min(1.0, max(0.0, (PATH_LAG_STOP - lag) / (PATH_LAG_STOP - PATH_LAG_SLOW)))
 
 
 def _interp_path(times: np.ndarray, qs: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
