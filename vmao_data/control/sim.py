@@ -148,7 +148,7 @@ class EpisodeSim:
         The path's clock slows down while the arm lags behind it (:func:`path_rate`): a joint at its
         torque limit -- a Sawyer wrist carrying the hand through a fast corner -- would otherwise fall
         up to 0.4 rad behind and cut across space the planner never checked. Clock time lost
-        waiting is bounded (``PATH_WAIT_SECONDS`` past the path's duration, then the end is
+        waiting is bounded (the path's duration plus ``PATH_WAIT_SECONDS``, then the end is
         commanded, as without the wait); while the arm keeps up the clock is the plain ``i dt``."""
         arm = self.arms[k]
         end = times[-1]
@@ -311,7 +311,7 @@ def timed_path(path: list[np.ndarray], speed: float | np.ndarray) -> tuple[np.nd
 # Lag (the largest joint's distance from its path target, rad) at which the path clock starts to
 # slow down, and at which it stops; tracking a 1 rad/s path lags ~0.02-0.05 rad on a free arm.
 PATH_LAG_SLOW, PATH_LAG_STOP = 0.08, 0.15
-PATH_WAIT_SECONDS = 2.0  # most clock time a path is held back past its duration
+PATH_WAIT_SECONDS = 2.0  # a path is held back at most its own duration plus this much (s)
 
 
 def path_rate(lag: float) -> float:
