@@ -8,7 +8,10 @@ measured in the same process:
   geometry comes from the per-scan cache (as :func:`vmao_model.train.train` runs; reading the cache
   is part of the ``train`` benchmark's data time). Reference: the implementation before the cache
   (FPS and ball queries with the PyTorch kernels inside every step, textbook gather-then-MLP
-  layers: :func:`vmao_model.cvae.use_reference_layers`); ``ratio`` = ours / reference (a speed-up).
+  layers: :func:`vmao_model.cvae.use_reference_layers`) with the architecture it had
+  (``REFERENCE_CONFIG``: 32 neighbours per ball at every level, a set upconv as the last decoder
+  layer); ``ratio`` = ours / reference (a speed-up). ``details.previous_config_step_s``: our layers
+  and cache on ``REFERENCE_CONFIG``, which splits the speed-up into kernels and architecture.
 - ``train_samples_per_s_bfloat16``: ours with the forward pass under bfloat16 autocast (the opt-in
   ``TrainConfig(precision="bfloat16")``), against the same float32 reference. Only where bfloat16
   matmuls are at least ``BF16_MIN_SHARE`` as fast as float32 ones on a small probe
@@ -18,8 +21,8 @@ measured in the same process:
 - ``flops_share_of_matmul``: floating-point operations of one training step (counted by
   ``torch.utils.flop_counter.FlopCounterMode``; matmuls only, as that counter does) per second of
   the step, as a share of what ``torch.matmul`` reaches on 4096 x 4096 float32 matrices in the same
-  run. ``details.reference_flops_share`` counts the reference implementation's operations over our
-  time instead (the work of the textbook layers, done in our time).
+  run. ``details.reference_flops_share`` counts the textbook layers' operations on our architecture
+  over our time instead (the work of the textbook layers, done in our time).
 - ``matmul_floor_samples_per_s``: samples/s of a step that did nothing but its matrix products,
   each timed alone on its shape (:func:`matmul_floor_s`): the ceiling of any fusion of the other
   operations with these matmul kernels; its ``floor_flops_per_s`` says how fast the step's skinny
@@ -70,6 +73,8 @@ MATMUL_N = 4096
 BF16_PROBE_N = 256  # the bfloat16 probe: 34 MFLOP, well under a second even at ~1 GFLOP/s
 BF16_MIN_SHARE = 0.25  # bfloat16 rows only where its matmul reaches this share of float32's
 MODELS = (ContactCVAE, Top1Baseline)
+# the architecture before the defaults took FlowNet3D's neighbour counts and 3-NN last layer
+REFERENCE_CONFIG = dataclasses.replace(ModelConfig(), sa_nsample=(32, 32, 32), final_layer="upconv")
 
 
 def synthetic_batch(batch: int, n: int = N_POINTS, seed: int = 0, device: str = "cpu"):
@@ -268,16 +273,21 @@ def train_rows(device: str, batches, info: dict, matmul: float, matmul_bf16: flo
             ours, ours_cpu = timed(train_step_fn(make_model(model_cls, cfg, device), xyz, rgb, labels, False),
                                    device, repeats=TRAIN_STEPS)
             peak = torch.cuda.max_memory_allocated() / 2**30 if device == "cuda" else None
-            ref, ref_cpu = timed(train_step_fn(make_model(model_cls, cfg, device, True), xyz, rgb, labels, True),
-                                 device, repeats=TRAIN_STEPS)
+            ref, ref_cpu = timed(train_step_fn(make_model(model_cls, REFERENCE_CONFIG, device, True), xyz, rgb,
+                                               labels, True), device, repeats=TRAIN_STEPS)
+            previous, _ = timed(train_step_fn(make_model(model_cls, REFERENCE_CONFIG, device), xyz, rgb, labels,
+                                              False), device, repeats=TRAIN_STEPS)
             flops = step_flops(make_model(model_cls, cfg, device), xyz, rgb, labels)
-            ref_flops = step_flops(make_model(model_cls, cfg, device, True), xyz, rgb, labels)
+            ref_flops = step_flops(make_model(model_cls, REFERENCE_CONFIG, device, True), xyz, rgb, labels)
+            textbook_flops = step_flops(make_model(model_cls, cfg, device, True), xyz, rgb, labels)
             floor, products = matmul_floor_s(make_model(model_cls, cfg, device), xyz, rgb, labels, device)
             details = dict(info, batch=batch, steps=TRAIN_STEPS, warmup=WARMUP, load=load,
                            step_s=ours, reference_step_s=ref, step_cpu_s=ours_cpu, reference_step_cpu_s=ref_cpu,
+                           previous_config_step_s=previous,
                            flops_per_step=flops,
                            reference_flops_per_step=ref_flops, matmul_flops_per_s=matmul,
-                           reference="FPS + ball queries (PyTorch kernels) in the step, textbook layers")
+                           reference=("FPS + ball queries (PyTorch kernels) in the step, textbook layers, "
+                                      "REFERENCE_CONFIG (nsample 32, 32, 32; last layer upconv)"))
             if peak is not None:
                 details["peak_gib"] = peak
             name = model_cls.__name__
@@ -291,7 +301,7 @@ def train_rows(device: str, batches, info: dict, matmul: float, matmul_bf16: flo
                                                 "with these kernels"))))
             rows.append(Result(f"model_train/{name}/flops_share_of_matmul/{tag}", flops / ours / matmul, "fraction",
                                details=dict(details, achieved_flops_per_s=flops / ours,
-                                            reference_flops_share=ref_flops / ours / matmul)))
+                                            reference_flops_share=textbook_flops / ours / matmul)))
             if matmul_bf16 is not None:
                 bf16, bf16_cpu = timed(train_step_fn(make_model(model_cls, cfg, device), xyz, rgb, labels, False, True),
                                        device, repeats=TRAIN_STEPS)

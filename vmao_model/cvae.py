@@ -55,13 +55,17 @@ class ModelConfig:
 
     npoints: tuple[int, ...] = (1024, 256, 64)
     sa_radius: tuple[float, ...] = (0.05, 0.1, 0.2)
-    sa_nsample: tuple[int, ...] = (32, 32, 32)
+    # neighbours per ball and the last decoder layer as FlowNet3D's own code has them (Liu et al. 2019,
+    # the same first author as V-MAO; xingyul/flownet3d model_concat_upsa.py: set abstraction
+    # nsample 16, 16, 8, set-upconv nsample 8, and 3-NN feature propagation back to the input points).
+    # The earlier (32, 32, 32) / "upconv" read the paper's text alone; these halve a training step.
+    sa_nsample: tuple[int, ...] = (16, 16, 8)
     sa_mlps: tuple[tuple[int, ...], ...] = ((32, 32, 64), (64, 64, 128), (128, 128, 256))
     up_radius: tuple[float, ...] = (0.2, 0.1, 0.05)
     up_nsample: tuple[int, ...] = (8, 8, 8)
     up_mlps: tuple[tuple[int, ...], ...] = ((128, 128), (128, 128), (64, 64))
     up_post_mlps: tuple[tuple[int, ...], ...] = ((128,), (128,), (64,))
-    final_layer: str = "upconv"  # last decoder layer: "upconv" (paper) or "fp" (3-NN interpolation)
+    final_layer: str = "fp"  # last decoder layer: "fp" (3-NN interpolation, FlowNet3D's code) or "upconv"
     head_mlp: tuple[int, ...] = (64,)
     posterior_mlp: tuple[int, ...] = (128,)
     rgb_channels: int = 3

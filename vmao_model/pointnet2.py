@@ -55,6 +55,25 @@ def index_points(points: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     return points[batch, idx]
 
 
+def interpolate(features: torch.Tensor, idx: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """Weighted sum of gathered rows: ``out[b, n] = sum_k weight[b, n, k] features[b, idx[b, n, k]]``
+    for ``features [B, S, C]``, ``idx`` and ``weight [B, N, k]`` -> ``[B, N, C]``.
+
+    On CPU one ``embedding_bag`` (``mode="sum"`` with per-sample weights): its backward adds into
+    ``[B*S, C]`` directly, where the gather form materialises ``[B, N, k, C]`` and ``index_put_``-s
+    it back (9 against 41 ms forward + backward at B=2, N=8192, S=1024, C=144 on 2 cores).
+    Elsewhere the gather form, whose CUDA backward is deterministic (see :func:`index_points`).
+    """
+    if features.device.type != "cpu":
+        return (index_points(features, idx) * weight.unsqueeze(-1)).sum(2)
+    B, S, C = features.shape
+    weight = weight.to(features.dtype)  # bfloat16 features under autocast: embedding_bag wants one dtype
+    rows = (idx + S * torch.arange(B, device=idx.device).view(B, 1, 1)).reshape(-1, idx.shape[-1])
+    out = F.embedding_bag(rows, features.reshape(B * S, C), per_sample_weights=weight.reshape(rows.shape),
+                          mode="sum")
+    return out.view(B, idx.shape[1], C)
+
+
 KERNELS = ("auto", "torch")
 
 
@@ -431,7 +450,7 @@ class FeaturePropagation(nn.Module):
         d2 = ((index_points(src_xyz, idx) - dst_xyz.unsqueeze(2)) ** 2).sum(-1)  # [B, N, k]
         weight = 1.0 / (d2 + 1e-8)
         weight = weight / weight.sum(-1, keepdim=True)
-        x = (index_points(src_features, idx) * weight.unsqueeze(-1)).sum(2)  # [B, N, C_src]
+        x = interpolate(src_features, idx, weight)  # [B, N, C_src]
         if dst_features is not None:
             x = torch.cat([x, dst_features], dim=-1)
         return self.mlp(x)

@@ -14,7 +14,7 @@ from vmao_model import (
     contact_loss,
     sample_contact_tuples,
 )
-from vmao_model.cvae import SetUpConv
+from vmao_model.cvae import FeaturePropagation, SetUpConv
 
 
 def _n_params(module):
@@ -56,8 +56,9 @@ def test_every_level_has_the_documented_shape(tiny_config, scenes):
     assert [tuple(l.xyz.shape) for l in levels] == [(B, N, 3), (B, 64, 3), (B, 16, 3), (B, 4, 3)]
     assert [l.features.shape[-1] for l in levels] == [6, 32, 64, 64]  # level 0: rgb + xyz
     assert [tuple(i.neighbours.shape) for i in geometry.sa] == [(B, 64, 16), (B, 16, 16), (B, 4, 8)]
-    # decoder layers, coarsest first: ball neighbours among the coarser level's points
-    assert [tuple(u.shape) for u in geometry.up] == [(B, 16, 4), (B, 64, 8), (B, N, 8)]
+    # decoder layers, coarsest first: ball neighbours among the coarser level's points, then the
+    # 3 nearest of level 1 for the input points (final_layer "fp")
+    assert [tuple(u.shape) for u in geometry.up] == [(B, 16, 4), (B, 64, 8), (B, N, 3)]
     mu, logvar = model.posterior(scenes.xyz, scenes.rgb, scenes.labels, geometry.sa)
     assert mu.shape == logvar.shape == (B, 4)
     out = model(scenes.xyz, scenes.rgb, scenes.labels)
@@ -72,10 +73,13 @@ def test_without_hidden_head_layers(tiny_config, scenes):
     assert out.logits.shape == (4, 256, 2) and out.mu.shape == (4, 4)
 
 
-def test_fp_final_layer(tiny_config, scenes):
-    cfg = dataclasses.replace(tiny_config, final_layer="fp")
-    model = ContactCVAE(cfg)
-    assert not isinstance(model.decoder.ups[-1], SetUpConv)
+def test_final_layer_choice(tiny_config, scenes):
+    """Default: FlowNet3D's 3-NN feature propagation to the input points; "upconv": a set upconv."""
+    assert tiny_config.final_layer == "fp"
+    assert isinstance(ContactCVAE(tiny_config).decoder.ups[-1], FeaturePropagation)
+    model = ContactCVAE(dataclasses.replace(tiny_config, final_layer="upconv"))
+    assert isinstance(model.decoder.ups[-1], SetUpConv)
+    assert [tuple(u.shape) for u in model.geometry(scenes.xyz).up][-1] == (4, 256, 8)
     assert model(scenes.xyz, scenes.rgb, scenes.labels).logits.shape == (4, 256, 2)
 
 

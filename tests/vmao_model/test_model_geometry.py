@@ -24,7 +24,7 @@ def test_batched_geometry_equals_per_scan_geometry_and_round_trips(tiny_config, 
     assert _equal(batched, Geometry.stack([g.arrays(0) for g in per_scan]))
     assert _equal(batched, compute_geometry(scenes.xyz, tiny_config, kernel="torch"))
     arrays = batched.arrays(1)
-    assert arrays["sa0_neighbours"].dtype == np.uint16 and arrays["up2"].shape == (256, 8)
+    assert arrays["sa0_neighbours"].dtype == np.uint16 and arrays["up2"].shape == (256, 3)  # final_layer "fp": 3 nearest
     assert _equal(per_scan[1].expand(3), Geometry.stack([arrays] * 3))
 
 

@@ -15,6 +15,7 @@ from vmao_model.pointnet2 import (
     farthest_point_sample,
     group,
     index_points,
+    interpolate,
     knn,
 )
 
@@ -249,3 +250,23 @@ def test_feature_propagation_interpolates_exactly_at_source_points():
         fp.mlp.linears[0].bias.zero_()
     feats = torch.rand(1, 16, 4)
     torch.testing.assert_close(fp(src, feats, src[:, :5], None), feats[:, :5], atol=1e-5, rtol=1e-5)
+
+
+def test_interpolate_equals_the_gather_form_in_values_and_gradients():
+    """The CPU ``embedding_bag`` path gives the weighted gather-sum and its gradients (features and
+    weights), with repeated indices, across batches whose rows must not mix."""
+    g = torch.Generator().manual_seed(3)
+    features = torch.rand(2, 16, 5, generator=g, dtype=torch.float64, requires_grad=True)
+    idx = torch.randint(0, 16, (2, 40, 3), generator=g)
+    idx[0, 0] = torch.tensor([7, 7, 2])  # one source twice in a query
+    weight = torch.rand(2, 40, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    ours = interpolate(features, idx, weight)
+    gather = (index_points(features, idx) * weight.unsqueeze(-1)).sum(2)
+    assert ours.shape == (2, 40, 5)
+    torch.testing.assert_close(ours, gather, rtol=1e-12, atol=1e-12)
+    assert torch.allclose(ours[1, 3], (features[1, idx[1, 3]] * weight[1, 3, :, None]).sum(0))
+    up = torch.rand(2, 40, 5, generator=g, dtype=torch.float64)
+    grads = torch.autograd.grad((ours * up).sum(), (features, weight))
+    reference = torch.autograd.grad((gather * up).sum(), (features, weight))
+    for got, want in zip(grads, reference):
+        torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
