@@ -5,8 +5,9 @@ table with a box on it) because only speed is measured here. Every figure has it
 measured in the same process:
 
 - ``train_samples_per_s``: forward, loss, backward and an Adam step on an in-memory batch whose
-  geometry comes from the per-scan cache (as :func:`vmao_model.train.train` runs; reading the cache
-  is part of the ``train`` benchmark's data time). Reference: the implementation before the cache
+  geometry comes from the per-scan cache (as :func:`vmao_model.train.train` runs, on CPU under its
+  :func:`~vmao_model.train.deterministic_algorithms`; reading the cache is part of the ``train``
+  benchmark's data time). Reference: the implementation before the cache
   (FPS and ball queries with the PyTorch kernels inside every step, textbook gather-then-MLP
   layers: :func:`vmao_model.cvae.use_reference_layers`) with the architecture it had
   (``REFERENCE_CONFIG``: 32 neighbours per ball at every level, a set upconv as the last decoder
@@ -48,6 +49,7 @@ reference alike.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import multiprocessing
 import os
@@ -63,6 +65,7 @@ from vmao_model.cvae import use_reference_layers
 from vmao_model.geometry import compute_geometry
 from vmao_model.memory import keep_large_allocations
 from vmao_model.pointnet2 import ball_query, farthest_point_sample, index_points
+from vmao_model.train import deterministic_algorithms
 
 N_POINTS = 8192
 CPU_BATCHES = (2, 8)
@@ -168,14 +171,18 @@ def train_step_fn(model, xyz, rgb, labels, reference: bool, bf16: bool = False):
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
     device = xyz.device.type
 
+    # as train() runs on CPU: deterministic algorithms (without NaN-filling fresh memory)
+    determinism = deterministic_algorithms if device == "cpu" else contextlib.nullcontext
+
     def step():
-        g = compute_geometry(xyz, cfg, kernel="torch") if reference else geometry
-        with torch.autocast(device, dtype=torch.bfloat16, enabled=bf16):
-            out = model(xyz, rgb, labels, geometry=g)
-        terms = model.loss(out, labels)
-        opt.zero_grad(set_to_none=True)
-        terms.total.backward()
-        opt.step()
+        with determinism():
+            g = compute_geometry(xyz, cfg, kernel="torch") if reference else geometry
+            with torch.autocast(device, dtype=torch.bfloat16, enabled=bf16):
+                out = model(xyz, rgb, labels, geometry=g)
+            terms = model.loss(out, labels)
+            opt.zero_grad(set_to_none=True)
+            terms.total.backward()
+            opt.step()
 
     return step
 

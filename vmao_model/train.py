@@ -48,9 +48,10 @@ import dataclasses
 import hashlib
 import json
 import math
+import contextlib
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 import numpy as np
 import torch
@@ -367,6 +368,27 @@ def _open_recording(cfg: TrainConfig, run_id: str, history: dict, model, val_dat
 # ---------------------------------------------------------------- the loop
 
 
+@contextlib.contextmanager
+def deterministic_algorithms() -> Iterator[None]:
+    """PyTorch's deterministic algorithms on for the block, the caller's settings restored after.
+
+    Without ``fill_uninitialized_memory``: that debugging aid (on by default with the flag) writes
+    NaN into every fresh tensor, a pass over each BatchNorm and matmul output (31 ms of a 200 ms
+    CVAE step at B2/N2048 on 2 cores), and changes no result of kernels that write what they
+    allocate -- which the bitwise-reproducibility tests check."""
+    import torch.utils.deterministic as deterministic
+
+    was = (torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled(),
+           deterministic.fill_uninitialized_memory)
+    torch.use_deterministic_algorithms(True)
+    deterministic.fill_uninitialized_memory = False
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(was[0], warn_only=was[1])
+        deterministic.fill_uninitialized_memory = was[2]
+
+
 def train(cfg: TrainConfig, on_step: Callable[[int, int, dict], None] | None = None) -> TrainResult:
     """Train (or resume) the run ``cfg.out``; ``on_step(step, steps, losses)`` after each step."""
     t_start = time.perf_counter()
@@ -397,13 +419,11 @@ def train(cfg: TrainConfig, on_step: Callable[[int, int, dict], None] | None = N
     counts = {"train_samples": len(train_data), "val_samples": len(val_data),
               "train_scenes": len(split.train_episodes), "val_scenes": len(split.val_episodes)}
     cuda_devices = [device.index or 0] if device.type == "cuda" else []
-    was_deterministic = torch.are_deterministic_algorithms_enabled()
-    was_warn_only = torch.is_deterministic_algorithms_warn_only_enabled()
     recording = None
-    with torch.random.fork_rng(devices=cuda_devices):
+    # CUDA would need CUBLAS_WORKSPACE_CONFIG; bitwise claims are CPU-only
+    determinism = deterministic_algorithms() if device.type == "cpu" else contextlib.nullcontext()
+    with torch.random.fork_rng(devices=cuda_devices), determinism:
         try:
-            if device.type == "cpu":  # CUDA would need CUBLAS_WORKSPACE_CONFIG; bitwise claims are CPU-only
-                torch.use_deterministic_algorithms(True)
             torch.manual_seed(cfg.seed)
             model = build_model(cfg.model, mc).to(device).train()
             opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
@@ -514,7 +534,6 @@ def train(cfg: TrainConfig, on_step: Callable[[int, int, dict], None] | None = N
                 if on_step is not None:
                     on_step(done, cfg.steps, losses)
         finally:
-            torch.use_deterministic_algorithms(was_deterministic, warn_only=was_warn_only)
             if recording is not None:
                 recording.close()
 

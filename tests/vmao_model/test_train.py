@@ -166,14 +166,18 @@ def test_tiny_dataset_overfits_and_kl_is_finite(overfit_run):
 
 
 def test_same_seed_gives_bitwise_identical_weights(dataset, tmp_path, tiny_config):
+    import torch.utils.deterministic
+
     rng_before, det_before = torch.get_rng_state(), torch.are_deterministic_algorithms_enabled()
+    fill_before = torch.utils.deterministic.fill_uninitialized_memory
     runs = [train(config(dataset, tmp_path / name, tiny_config, seed=seed, rerun=False))
             for name, seed in (("a", 3), ("b", 3), ("c", 4))]
     a, b, c = (load_checkpoint(r.last).payload["model_state"] for r in runs)
     assert states_equal(a, b) and not states_equal(a, c)
     assert json.loads(runs[0].metrics.read_text())["loss"] == json.loads(runs[1].metrics.read_text())["loss"]
-    # train() leaves the caller's RNG and deterministic-algorithms flag as they were
+    # train() leaves the caller's RNG and deterministic-algorithms flags as they were
     assert torch.equal(torch.get_rng_state(), rng_before) and torch.are_deterministic_algorithms_enabled() == det_before
+    assert torch.utils.deterministic.fill_uninitialized_memory == fill_before
 
 
 def test_resume_ends_bitwise_equal_to_an_uninterrupted_run(dataset, tmp_path, tiny_config):
