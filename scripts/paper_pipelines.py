@@ -66,7 +66,7 @@ def small() -> str:
            "# in that order, freeze as small-v1, train V-MAO (CVAE) and the Top-1 baseline (1200 steps), evaluate\n"
            "# each on 50 seeded runs (estimated perception) into one evaluation folder, and write table1.md there:\n"
            "# our rates beside the paper's (`vmao-data table out/paper-small/evaluation`).\n"
-           "# Time on 2 cores: 1 h 14 min (3edc14f, 2026-12-25, nothing else running). Not run in CI.\n"
+           "# Time on 2 cores: 1 h 14 min (3edc14f, 2026-12-25, alone but for a niced 2-min test at first). Not run in CI.\n"
            "# The paper's real objects instead: in build-assets, partnet_root = a PartNet-Mobility folder (DIR/ID/;\n"
            "# here \"../shared/realdata/partnet-mobility\" from the repository root) and\n"
            f"# ids = {json.dumps([STAND_INS[a] for a in SMALL_ASSETS])} in place of catalog, and asset = \"ID\" in the "

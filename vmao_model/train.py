@@ -44,11 +44,11 @@ checkpoint like the losses; a rollout that the checkpoint resumed from was due b
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
 import math
-import contextlib
 import time
 from pathlib import Path
 from typing import Callable, Iterator

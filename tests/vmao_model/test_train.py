@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import torch.utils.deterministic
 from typer.testing import CliRunner
 
 from vmao_data.cli import app
@@ -166,8 +167,6 @@ def test_tiny_dataset_overfits_and_kl_is_finite(overfit_run):
 
 
 def test_same_seed_gives_bitwise_identical_weights(dataset, tmp_path, tiny_config):
-    import torch.utils.deterministic
-
     rng_before, det_before = torch.get_rng_state(), torch.are_deterministic_algorithms_enabled()
     fill_before = torch.utils.deterministic.fill_uninitialized_memory
     runs = [train(config(dataset, tmp_path / name, tiny_config, seed=seed, rerun=False))
