@@ -369,20 +369,37 @@ class _GroupSampler:
 
     def by_room(self, candidates: list[list], held: list = ()) -> list[tuple[int, ...]]:
         """Every combination of ``candidates`` (per part, its ContactTuples in draw order; a
-        combination: one index per part), best first: by the room it leaves the hands
-        (:class:`control.HandRoom`, at the latest estimate), also against the ``held`` grasps
-        (ContactTuples of arms already holding); ties: the more probable draws (lower indices)."""
+        combination: one index per part), best first, as seed demos are ranked
+        (:func:`control.demo_contacts`): by the room it leaves the hands (:class:`control.HandRoom`),
+        also against the ``held`` grasps (ContactTuples of arms already holding); then near the
+        object's centre of mass (:func:`control.off_centre`, held grasps included) or not — within
+        ``OFF_CENTRE_SLACK`` of the nearest combination; ties: the more probable draws (lower
+        indices). All at the latest estimate.
+
+        Why the centre of mass: the CVAE puts much of a laptop base's mass at its front corners;
+        lifted there, the base tilts in the fingers and the lid's hand meets it askew (paper-small at
+        3edc14f, laptop_c sequential: 15 of the 24 runs that pinched the base within 5 cm of a
+        front corner succeeded, 23 of the other 26)."""
         import itertools
 
-        poses = self.observed[-1].poses
+        from vmao_data.control import off_centre
+        from vmao_data.control.episode import OFF_CENTRE_SLACK
+
+        obs = self.observed[-1]
         room = self.hand_room()
-        held_world = [c.world(poses[c.part]) for c in held]
+        com = self.geometry.com(obs.qpos)
+        held_world = [(c.part, c.world(obs.poses[c.part])) for c in held]
+        combos = list(itertools.product(*[range(len(c)) for c in candidates]))
+        grasps = {combo: held_world + [(candidates[p][i].part, candidates[p][i].world(obs.poses[candidates[p][i].part]))
+                                       for p, i in enumerate(combo)] for combo in combos}
+        off = {combo: off_centre(g, com) for combo, g in grasps.items()}
+        nearest = min(off.values(), default=0.0)
 
         def key(combo):
-            grasps = held_world + [candidates[p][i].world(poses[candidates[p][i].part]) for p, i in enumerate(combo)]
-            return (*room.key(*room.spread(grasps)), sum(combo))
+            return (*room.key(*room.spread([g for _, g in grasps[combo]])),
+                    off[combo] > nearest + OFF_CENTRE_SLACK, sum(combo))
 
-        return sorted(itertools.product(*[range(len(c)) for c in candidates]), key=key)  # stable
+        return sorted(combos, key=key)  # stable
 
     def antipodal(self, part: int, f1: np.ndarray, f2: np.ndarray, n1: np.ndarray | None = None,
                   n2: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:

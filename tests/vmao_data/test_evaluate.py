@@ -393,3 +393,36 @@ def test_sampled_pairs_close_like_the_demos_and_combinations_leave_the_hands_roo
         assert _attempt_order(sampler, [[first, first], second], first_group={0, 1})[0] == (0, 1)
     finally:
         sampler.close()
+
+
+def test_combinations_near_the_centre_of_mass_come_first_where_the_room_is_the_same(catalog_assets, checkpoint):
+    """On a real pliers_b scene (oracle perception), as seed demos are ranked: of two root-part draws
+    that leave the hands the same room, the one 15 cm off the object's centre of mass is tried after
+    the one 2 cm off it, though it was drawn first; one 3 cm off (within ``OFF_CENTRE_SLACK``) keeps
+    its place. The centre of mass is the estimate's (here the truth: MuJoCo's subtree COM)."""
+    from vmao_data.control import ContactTuple, off_centre
+    from vmao_data.control.episode import object_com
+
+    scene, sampler = _pliers_sampler(catalog_assets, checkpoint)
+    try:
+        sampler.scan()
+        obs = sampler.observed[-1]
+        com = sampler.geometry.com(obs.qpos)
+        np.testing.assert_allclose(com, object_com(scene, scene.reset()), atol=1e-6)
+
+        def at(part, offset):  # a pinch 2 cm wide across y, its midpoint at com + offset (x, y)
+            T = obs.poses[part]
+            mid = com + [offset[0], offset[1], 0.0]
+            f1, f2 = (T[:3, :3].T @ (mid + [0.0, s, 0.0] - T[:3, 3]) for s in (-0.01, 0.01))
+            return ContactTuple(part, f1, f2)
+
+        far, near, slightly, other = at(0, (0.15, 0.0)), at(0, (0.02, 0.0)), at(0, (0.03, 0.0)), at(1, (-0.2, 0.2))
+        assert off_centre([(0, far.world(obs.poses[0])), (1, other.world(obs.poses[1]))], com) == \
+            pytest.approx(3 * 0.15 + 0.2 * np.sqrt(2), abs=1e-9)
+        room = sampler.hand_room()
+        keys = {room.key(*room.spread([c.world(obs.poses[0]), other.world(obs.poses[1])])) for c in (far, near)}
+        assert len(keys) == 1  # the same room either way
+        assert sampler.by_room([[far, near], [other]]) == [(1, 0), (0, 0)]
+        assert sampler.by_room([[slightly, near], [other]]) == [(0, 0), (1, 0)]
+    finally:
+        sampler.close()

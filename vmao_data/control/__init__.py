@@ -15,8 +15,9 @@
 """
 
 from vmao_data.control.config import CAUSES, ORDERS, EpisodeConfig, EpisodeFailure, Outcome
-from vmao_data.control.episode import HandRoom, assign_arms, demo_contacts, grasp_groups, plannable, run_episode
+from vmao_data.control.episode import (HandRoom, assign_arms, demo_contacts, grasp_groups, off_centre, plannable,
+                                      run_episode)
 from vmao_data.control.grasp import ContactTuple
 
 __all__ = ["CAUSES", "ORDERS", "ContactTuple", "EpisodeConfig", "EpisodeFailure", "Outcome", "assign_arms",
-           "demo_contacts", "grasp_groups", "plannable", "run_episode", "HandRoom"]
+           "demo_contacts", "grasp_groups", "off_centre", "plannable", "run_episode", "HandRoom"]

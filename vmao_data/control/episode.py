@@ -46,8 +46,17 @@ def object_com(scene, d) -> np.ndarray:
     return d.subtree_com[scene.part_body_ids[0]].copy()
 
 
+def off_centre(grasps, com: np.ndarray) -> float:
+    """How far grasps are from the object's centre of mass ``com`` [3] in the table plane (m, summed):
+    ``grasps`` is (part, finger points [2, 3] world) per grasp; the root part's counts thrice (it is
+    grasped first and may carry the whole object: a laptop lifted at a corner of its base twists
+    out of the fingers). Ranks seed demos (:func:`demo_contacts`) and the model's samples (the
+    evaluation) alike."""
+    return float(sum((3.0 if p == 0 else 1.0) * norm((np.mean(g, axis=0) - com)[:2]) for p, g in grasps))
+
+
 __all__ = ["CAUSES", "ORDERS", "EpisodeConfig", "Outcome", "grasp_groups", "run_episode", "assign_arms",
-           "demo_contacts", "plannable"]
+           "demo_contacts", "off_centre", "plannable"]
 
 
 def goal_errors(sim: EpisodeSim, perceived: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -276,17 +285,10 @@ def demo_contacts(scene, demo_choice: int = 0, order: str | None = None) -> list
         return room.spread([grasps[p][i] for p, i in enumerate(combo)])
 
     com = object_com(scene, d0)
-
-    def off_centre(combo) -> float:
-        """How far the grasps are from the object's centre of mass; the root part's counts thrice
-        (it is grasped first and may carry the whole object)."""
-        return sum((3.0 if p == 0 else 1.0) * norm((np.mean(grasps[p][i], axis=0) - com)[:2])
-                   for p, i in enumerate(combo))
-
     keys = {}
     for c in combos:
         gap, stagger = spread(c)
-        keys[c] = (*HandRoom.key(gap, stagger), round(off_centre(c), 4))
+        keys[c] = (*HandRoom.key(gap, stagger), round(off_centre([(p, grasps[p][i]) for p, i in enumerate(c)], com), 4))
     ranked = sorted(combos, key=keys.get)  # stable: ties keep the demo order
     top = keys[ranked[0]]
     best = [c for c in ranked if keys[c][0] <= top[0] + 1e-4 and keys[c][1] <= top[1] + 1e-4

@@ -116,6 +116,16 @@ class ObjectGeometry:
         mujoco.mj_kinematics(self.scene.model, kd)
         return self.scene.part_poses(kd)
 
+    def com(self, object_qpos: np.ndarray) -> np.ndarray:
+        """[3] the object's centre of mass (world) at an object qpos [7 + J]: the subtree of its free
+        body, with the scene model's masses."""
+        kd = self._kd
+        kd.qpos[:] = self.scene.data.qpos
+        kd.qpos[self.adr] = object_qpos
+        mujoco.mj_kinematics(self.scene.model, kd)
+        mujoco.mj_comPos(self.scene.model, kd)
+        return kd.subtree_com[self.free_body].copy()
+
 
 def check_object_qpos(q: np.ndarray, n: int, reason: str) -> np.ndarray:
     """``q`` as a [n] float array; a wrong shape or a non-finite value is a perception failure."""
